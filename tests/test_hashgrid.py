@@ -1,9 +1,13 @@
-"""The pure-PyTorch hash grid: exact values against a naive reference, gradients, sparse updates, bounds."""
+"""The hash grid: exact values against a naive reference, compiled kernels against the tensor path, gradients,
+sparse updates, bounds."""
 from __future__ import annotations
+
+import shutil
 
 import pytest
 import torch
 
+from ovaf_app.field import native
 from ovaf_app.field.hashgrid import HashGrid, SparseRowAdam, level_resolutions, reference_encode
 
 
@@ -104,8 +108,10 @@ def test_degenerate_box_axis_is_finite():
     assert torch.isfinite(g(x)).all()
 
 
-def test_sparse_gradient_and_optimiser_touch_only_used_rows():
+@pytest.mark.parametrize("use_native", [True, False])
+def test_sparse_gradient_and_optimiser_touch_only_used_rows(use_native):
     g = make_grid(levels=3, finest_resolution=12)
+    g.use_native = use_native
     before = g.table.detach().clone()
     x = points(5)
     idx, _ = g.corners(g.normalise(x), g.levels)
@@ -121,6 +127,7 @@ def test_sparse_gradient_and_optimiser_touch_only_used_rows():
     assert used.sum() < g.table.shape[0] // 2
     # Lazy Adam matches torch.optim.SparseAdam's update rule on the touched rows.
     g2 = make_grid(levels=3, finest_resolution=12)
+    g2.use_native = use_native
     ref = torch.optim.SparseAdam([g2.table], lr=0.1, betas=(0.9, 0.99), eps=1e-15)
     for _ in range(3):
         ref.zero_grad()
@@ -131,10 +138,39 @@ def test_sparse_gradient_and_optimiser_touch_only_used_rows():
         g(x).square().sum().backward()
         opt.step()
     torch.testing.assert_close(g.table.detach(), g2.table.detach(), rtol=1e-5, atol=1e-6)
-    # Optimiser state round-trips without the scratch buffers.
+    # Optimiser state round-trips without the scratch buffers (only the F.embedding path keeps one).
     sd = opt.state_dict()
     assert "scratch" not in next(iter(sd["state"].values()))
-    assert "scratch" in next(iter(opt.state.values()))
+    assert ("scratch" in next(iter(opt.state.values()))) == (native.kernels() is None or not use_native)
+    opt2 = SparseRowAdam([g2.table], lr=0.1)
+    opt2.load_state_dict(sd)
+    torch.testing.assert_close(next(iter(opt2.state.values()))["exp_avg"], next(iter(opt.state.values()))["exp_avg"])
+
+
+def test_compiled_kernels_are_built_where_a_compiler_exists():
+    if shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler on this machine: the tensor path is used")
+    assert native.enabled() and native.kernels() is not None
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(features=4, levels=5, finest_resolution=40),
+                                dict(levels=2, finest_resolution=5, log2_table=12)])  # last: all levels dense
+def test_compiled_kernels_equal_the_tensor_path(kw):
+    if native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    g = make_grid(**kw)
+    lo, hi = g.lo, g.hi
+    x = torch.cat([points(300, seed=3), lo[None] - 0.3, hi[None] + 0.2, hi[None], lo[None],
+                   torch.stack([lo[0], hi[1], (lo[2] + hi[2]) / 2])[None]])  # outside, on faces, corners
+    assert g._kernels(x) is not None
+    torch.testing.assert_close(g(x), g.encode_torch(x), rtol=0, atol=1e-6)
+    torch.testing.assert_close(g(x, 2, table_grad=False), g.encode_torch(x, 2, False), rtol=0, atol=1e-6)
+    # Table gradient: the kernels' coalesced rows equal the tensor path's summed duplicates; two calls add up.
+    wts = torch.randn(len(x), g.out_dim)
+    ga, = torch.autograd.grad((g(x) * wts).sum() + g(x[:50]).sum(), g.table)
+    gb, = torch.autograd.grad((g.encode_torch(x) * wts).sum() + g.encode_torch(x[:50]).sum(), g.table)
+    torch.testing.assert_close(ga.to_dense(), gb.to_dense(), rtol=1e-5, atol=1e-6)
+    assert not g.scratch()[0].any() and not g.scratch()[1].any()  # buffers are left clean for the next step
 
 
 def test_encoding_is_deterministic():

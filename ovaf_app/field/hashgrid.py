@@ -10,9 +10,17 @@ reference, which used only [0.5, 1]). Points outside the box are clamped onto it
 features of the nearest box point and no gradient with respect to position. A point exactly on the upper
 face uses the last cell with interpolation weight 1 (no out-of-range corner).
 
-`SparseRowAdam` updates only the rows a step touched (lazy Adam, like torch.optim.SparseAdam) but sums
-duplicate row gradients with `index_add_` into a persistent scratch buffer instead of sorting, which is
-several times faster on CPU for the ~10^6 duplicate-heavy rows of a batch.
+Two implementations of one encoding: on CPU (float32 points that need no position gradient, the training
+and query case) compiled kernels (field/native.py, csrc/hashgrid.cpp) fuse corner maths, gather and
+weighted sum, and their backward returns the table gradient already summed per touched row (a coalesced
+sparse tensor); everywhere else (CUDA, position gradients, no compiler, OVAF_NATIVE=0) the tensor code
+below runs. `encode_torch` is that tensor path by name; tests check the two against each other and
+against the loop reference `reference_encode`.
+
+`SparseRowAdam` updates only the rows a step touched (lazy Adam, like torch.optim.SparseAdam). Coalesced
+gradients (the kernels') go straight to a fused per-row update; uncoalesced ones (F.embedding's) are
+first summed with `index_add_` into a persistent scratch buffer instead of sorting, which is several
+times faster on CPU for the ~10^6 duplicate-heavy rows of a batch.
 """
 from __future__ import annotations
 
@@ -22,6 +30,8 @@ from typing import Iterable
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from . import native
 
 PRIMES = (1, 2654435761, 805459861)
 
@@ -71,6 +81,10 @@ class HashGrid(nn.Module):
         strides = torch.tensor([[1, r + 1, (r + 1) ** 2] for r in self.resolutions[: self.num_dense]], dtype=torch.int64)
         self.register_buffer("dense_strides", strides.reshape(-1, 3), persistent=False)
         self.register_buffer("primes", torch.tensor(PRIMES, dtype=torch.int64), persistent=False)
+        self._level_args = ([int(r) for r in self.resolutions], [int(o) for o in offsets],
+                            [bool(d) for d in dense], self.log2_table)
+        self.use_native = True  # False forces the tensor path (tests, comparisons)
+        self._scratch: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def out_dim(self) -> int:
@@ -124,12 +138,56 @@ class HashGrid(nn.Module):
         gradients still flow.
         """
         n_levels = self.levels if n_levels is None else int(n_levels)
+        k = self._kernels(xyz)
+        if k is None:
+            return self.encode_torch(xyz, n_levels, table_grad)
+        if table_grad and self.table.requires_grad and torch.is_grad_enabled():
+            return _NativeEncode.apply(xyz, self.table, self, n_levels)
+        return k.encode_forward(xyz, self.table.detach(), self.lo, self.hi, *self._level_args, n_levels)
+
+    def _kernels(self, xyz: torch.Tensor):
+        """The compiled kernels when they apply to this call, else None."""
+        if not (self.use_native and xyz.device.type == "cpu" and xyz.dtype == torch.float32
+                and self.table.dtype == torch.float32 and not xyz.requires_grad):
+            return None
+        return native.kernels()
+
+    def scratch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Persistent (rows, F) gradient accumulator and (rows,) touched flags for the kernels' backward."""
+        if self._scratch is None or self._scratch[0].shape != self.table.shape:
+            self._scratch = (torch.zeros_like(self.table, memory_format=torch.contiguous_format),
+                             torch.zeros(self.table.shape[0], dtype=torch.uint8))
+        return self._scratch
+
+    def encode_torch(self, xyz: torch.Tensor, n_levels: int | None = None, table_grad: bool = True) -> torch.Tensor:
+        """The tensor implementation of `forward` (any device, position gradients)."""
+        n_levels = self.levels if n_levels is None else int(n_levels)
         u = self.normalise(xyz)
         idx, w = self.corners(u, n_levels)
         table = self.table if table_grad else self.table.detach()
         feats = F.embedding(idx, table, sparse=True)                               # (N, l, 8, F)
         out = (feats * w.to(feats.dtype).unsqueeze(-1)).sum(2)                     # mul+sum beats einsum's bmm
         return out.reshape(xyz.shape[0], n_levels * self.features)
+
+
+class _NativeEncode(torch.autograd.Function):
+    """Kernel forward; backward gives the table a coalesced sparse gradient (unique rows, summed)."""
+
+    @staticmethod
+    def forward(ctx, xyz: torch.Tensor, table: torch.Tensor, grid: HashGrid, n_levels: int) -> torch.Tensor:
+        ctx.save_for_backward(xyz)
+        ctx.grid, ctx.n_levels = grid, n_levels
+        return native.kernels().encode_forward(xyz, table, grid.lo, grid.hi, *grid._level_args, n_levels)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        (xyz,) = ctx.saved_tensors
+        grid = ctx.grid
+        scratch, touched = grid.scratch()
+        rows, vals = native.kernels().encode_backward(xyz, grad_out, scratch, touched, grid.lo, grid.hi,
+                                                      *grid._level_args, ctx.n_levels)
+        g = torch.sparse_coo_tensor(rows[None], vals, grid.table.shape, is_coalesced=True, check_invariants=False)
+        return None, g, None, None
 
 
 def reference_encode(grid: HashGrid, xyz: torch.Tensor, n_levels: int | None = None) -> torch.Tensor:
@@ -162,6 +220,15 @@ def reference_encode(grid: HashGrid, xyz: torch.Tensor, n_levels: int | None = N
     return torch.stack(rows)
 
 
+def _unique_rows(g: torch.Tensor) -> bool:
+    """Whether a sparse row gradient has each row once. The kernels' gradient is built coalesced, but
+    autograd's shallow copy into `.grad` drops the flag, so strictly ascending indices count too."""
+    if g.is_coalesced():
+        return True
+    ind = g._indices()[0]
+    return bool((ind[1:] > ind[:-1]).all()) if ind.numel() > 1 else True
+
+
 class SparseRowAdam(torch.optim.Optimizer):
     """Lazy Adam for parameters with sparse row gradients (from `F.embedding(sparse=True)`).
 
@@ -189,7 +256,15 @@ class SparseRowAdam(torch.optim.Optimizer):
                 st["step"] += 1
                 t = float(st["step"])
                 g = p.grad
-                if g.is_sparse:
+                unique = g.is_sparse and _unique_rows(g)
+                k = native.kernels() if unique and p.device.type == "cpu" else None
+                if k is not None and p.dtype == torch.float32 and p.is_contiguous():
+                    k.sparse_adam_(p, st["exp_avg"], st["exp_avg_sq"], g._indices()[0], g._values(), lr, b1, b2, eps,
+                                   1 - b1 ** t, 1 - b2 ** t)
+                    continue
+                if unique:
+                    rows, gr = g._indices()[0], g._values()
+                elif g.is_sparse:
                     scratch = st.get("scratch")
                     if scratch is None or scratch.shape != p.shape:
                         scratch = st["scratch"] = torch.zeros_like(p)

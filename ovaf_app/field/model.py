@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .attention import TokenAttention
 from .config import FieldConfig
 from .hashgrid import HashGrid
 
@@ -33,26 +34,6 @@ def sphere_offsets(k: int, radius: float) -> torch.Tensor:
     r = torch.sqrt((1.0 - z * z).clamp_min(0.0))
     phi = i * math.pi * (3.0 - math.sqrt(5.0))
     return (torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], 1) * radius).float()
-
-
-class TokenAttention(nn.Module):
-    """Multi-head attention of the centre token (query) over all neighbourhood tokens (keys/values)."""
-
-    def __init__(self, dim: int, heads: int):
-        super().__init__()
-        self.heads, self.dh = heads, dim // heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.out = nn.Linear(dim, dim)
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        n, s, d = tokens.shape
-        q, k, v = self.qkv(tokens).split(d, dim=-1)
-        q = q[:, 0].reshape(n, self.heads, self.dh)
-        k = k.reshape(n, s, self.heads, self.dh)
-        v = v.reshape(n, s, self.heads, self.dh)
-        # Broadcast products, not einsum: its tiny batched matmuls are slow on CPU.
-        att = ((q[:, None] * k).sum(-1) * (1.0 / math.sqrt(self.dh))).softmax(1)   # (N, S, heads)
-        return self.out((att[..., None] * v).sum(1).reshape(n, d))
 
 
 class AffordanceField(nn.Module):
@@ -108,13 +89,13 @@ class AffordanceField(nn.Module):
             # Context lookups: no gradient into the table (its rows are trained by their own points'
             # centre lookups), which keeps the sparse backward to one scatter of the centre corners.
             neigh = self.neighbour(self.grid(nb, c.neighbour_levels, table_grad=False)).reshape(n, k, -1)
-            tokens = torch.cat([centre[:, None], neigh], 1) + self.token_pos
-            if he is not None:
-                tokens = tokens + he[:, None]
             if c.variant == "concat":
+                tokens = torch.cat([centre[:, None], neigh], 1) + self.token_pos
+                if he is not None:
+                    tokens = tokens + he[:, None]
                 fused = self.fuse(tokens.reshape(n, -1))
             else:
-                fused = tokens[:, 0] + self.attn(tokens)
+                fused = self.attn.fuse(centre, neigh, self.token_pos, he)  # = t_0 + attn(tokens)
         else:
             fused = centre if he is None else centre + he
         return self.mlp(self.norm(fused)), heat_pred

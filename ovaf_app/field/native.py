@@ -1,0 +1,81 @@
+"""The field's compiled CPU kernels (csrc/: hash grid, attention mixing): build once per machine, load, or fall back.
+
+`kernels()` returns the loaded extension module, or None when it cannot be used (no C++ compiler, a
+failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid.py, attention.py), which
+compute the same values and stay the references the tests compare the kernels against. The build goes through
+torch.utils.cpp_extension (ninja + the system C++ compiler, OpenMP) into ~/.cache/ovaf/native ($OVAF_NATIVE_DIR), keyed
+by the source's hash and the torch version, so it happens once (about a minute; `make setup` does it).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp")]
+NAME = "ovaf_kernels"
+_STATE: dict[str, object] = {}
+
+
+def enabled() -> bool:
+    return os.environ.get("OVAF_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def build_dir() -> Path:
+    import torch
+
+    root = os.environ.get("OVAF_NATIVE_DIR")  # not $OVAF_CACHE: benches point that at fresh temp folders
+    base = Path(root) if root else Path.home() / ".cache" / "ovaf" / "native"
+    src = b"".join(p.read_bytes() for p in SOURCES)
+    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    return base / f"kernels-{key}"
+
+
+def _build(verbose: bool = False) -> ModuleType:
+    from torch.utils import cpp_extension
+
+    out = build_dir()
+    built = out / f"{NAME}.so"
+    if built.is_file():  # the folder is keyed by source + torch: import directly, skipping ninja (~1.5 s)
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location(NAME, built)
+        if spec is not None and spec.loader is not None:
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            return mod
+    out.mkdir(parents=True, exist_ok=True)
+    return cpp_extension.load(name=NAME, sources=[str(p) for p in SOURCES], build_directory=str(out),
+                              extra_cflags=["-O3", "-fopenmp", "-fno-math-errno"], extra_ldflags=["-fopenmp"], verbose=verbose)
+
+
+def kernels(verbose: bool = False) -> ModuleType | None:
+    """The compiled kernels (built on first use), or None (then a one-time warning says why)."""
+    if not enabled():
+        return None
+    if "module" not in _STATE:
+        try:
+            _STATE["module"] = _build(verbose)
+        except Exception as exc:  # noqa: BLE001 - any build failure means: use the torch path
+            _STATE["module"] = None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            warnings.warn(f"ovaf: compiled field kernels unavailable ({first}); using the slower "
+                          "pure-torch path", RuntimeWarning, stacklevel=2)
+    return _STATE["module"]  # type: ignore[return-value]
+
+
+def main() -> int:
+    """`python -m ovaf_app.field.native`: build (or find) the kernels and say where; exit 1 if unavailable."""
+    mod = kernels(verbose="-v" in sys.argv)
+    if mod is None:
+        print("ovaf: compiled field kernels unavailable; the pure-torch path will be used")
+        return 1
+    print(f"ovaf: field kernels ready in {build_dir()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

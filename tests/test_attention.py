@@ -1,0 +1,68 @@
+"""The field's token attention: the folded fast path (compiled kernel and tensor code) equals the plain one."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ovaf_app.field import native
+from ovaf_app.field.attention import TokenAttention
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def inputs(n=37, k=4, d=16, heat=True, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    mk = lambda *s: torch.randn(*s, generator=g).requires_grad_(True)  # noqa: E731
+    return mk(n, d), mk(n, k, d), mk(k + 1, d), (mk(n, d) if heat else None)
+
+
+def plain(att: TokenAttention, centre, neigh, pos, heat):
+    tokens = torch.cat([centre[:, None], neigh], 1) + pos
+    if heat is not None:
+        tokens = tokens + heat[:, None]
+    return tokens[:, 0] + att(tokens)
+
+
+def grads(out, tensors, att):
+    wts = torch.randn(out.shape, generator=torch.Generator().manual_seed(5))
+    leaves = [t for t in tensors if t is not None] + list(att.parameters())
+    return torch.autograd.grad((out * wts).sum(), leaves)
+
+
+@pytest.mark.parametrize("heat", [True, False])
+@pytest.mark.parametrize("use_native", [True, False])
+def test_folded_attention_equals_plain_attention(heat, use_native):
+    if use_native and native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    torch.manual_seed(0)
+    att = TokenAttention(16, 4)
+    with torch.no_grad():
+        att.qkv.bias.normal_()  # non-zero biases: the folded path must handle the query and value biases
+        att.out.bias.normal_()
+    att.use_native = use_native
+    x = inputs(heat=heat)
+    ref, fast = plain(att, *x), att.fuse(*x)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(grads(fast, x, att), grads(ref, x, att)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_attention_weights_follow_the_scores():
+    """A token aligned with the query dominates: the output moves towards that token's value."""
+    torch.manual_seed(1)
+    att = TokenAttention(8, 1)
+    with torch.no_grad():
+        att.qkv.weight.zero_()
+        att.qkv.bias.zero_()
+        att.qkv.weight[:8].copy_(torch.eye(8) * 4)     # q = 4 t0
+        att.qkv.weight[8:16].copy_(torch.eye(8))       # k = t
+        att.qkv.weight[16:].copy_(torch.eye(8))        # v = t
+        att.out.weight.copy_(torch.eye(8))
+        att.out.bias.zero_()
+    centre = torch.zeros(1, 8)
+    centre[0, 0] = 1.0
+    neigh = torch.zeros(1, 2, 8)
+    neigh[0, 0, 0] = 3.0   # aligned with the query: large score
+    neigh[0, 1, 1] = 3.0   # orthogonal: score 0
+    out = att.fuse(centre, neigh, torch.zeros(3, 8), None) - centre
+    assert out[0, 0] > 2.0 and out[0, 1] < 0.1
