@@ -46,3 +46,18 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def rrd_contents(path) -> dict[str, set[str]]:
+    """Entity path -> component names of a Rerun recording, decoded by Rerun's own reader (`rerun rrd print`)."""
+    import re
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(path)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out: dict[str, set[str]] = {}
+    for m in re.finditer(r"Chunk\(\w+\) with \d+ rows \([^)]*\) - (\S+) - data columns: \[([^\]]*)\]", proc.stdout):
+        out.setdefault(m.group(1), set()).update(m.group(2).split())
+    return out

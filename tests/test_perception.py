@@ -16,6 +16,7 @@ import numpy as np
 from ovaf_app.render.views import look_at_pose
 import pytest
 
+from conftest import rrd_contents
 from ovaf_app.errors import InputError, OvafError
 from ovaf_app.perception.knowledge import SCENEFUN3D_LABELS, Knowledge
 from ovaf_app.perception.labelset import BACKGROUND_TEXT, LabelSet
@@ -295,6 +296,13 @@ def test_rerun_recording_written(gt_scene, tmp_path):
                        rerun_path=str(rrd))
     assert len(ls) > 0 and rrd.is_file() and rrd.stat().st_size > 10_000
     assert rrd.read_bytes()[:4] == b"RRF2"
+    from ovaf_app.perception import rerun_log
+
+    got = rrd_contents(rrd)
+    for entity, component in ((rerun_log.CLOUD, "Points3D:positions"), (rerun_log.LABELS, "Points3D:class_ids"),
+                              (rerun_log.IMAGE, "EncodedImage:blob"), (rerun_log.HEATMAP, "EncodedImage:blob"),
+                              (rerun_log.DETECTIONS, "Boxes2D:centers"), (rerun_log.CAMERA, "Pinhole:image_from_camera")):
+        assert component in got.get("/" + entity, set()), (entity, sorted(got))
 
 
 def test_label_cli(tmp_path, gt_scene, capsys, text):

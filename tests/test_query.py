@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import rrd_contents
 from ovaf_app.cli import main as cli_main
 from ovaf_app.errors import InputError, OvafError
 from ovaf_app.eval.oracle import make_scene, oracle_cache
@@ -255,6 +256,12 @@ def test_cli_query_writes_exact_json_schema_and_per_query_files(tmp_path, oracle
     names = sorted(p.name for p in tmp_path.iterdir())
     assert "q-01-open-the-fridge.ply" in names and "q-02-give-me-the-knife.region.ply" in names
     assert "m-01-open-the-fridge.txt" in names and "q.rrd" in names and (tmp_path / "q.rrd").stat().st_size > 1000
+    from ovaf_app.query import rerun_log
+
+    got = rrd_contents(tmp_path / "q.rrd")
+    for entity, component in ((rerun_log.ENTITY_CLOUD, "Points3D:positions"), (rerun_log.ENTITY_SCORES, "Points3D:colors"),
+                              (rerun_log.ENTITY_REGIONS, "Points3D:class_ids"), (rerun_log.ENTITY_TARGETS, "Arrows3D:vectors")):
+        assert component in got.get("/" + entity, set()), (entity, sorted(got))
     # Second run without --force: refused before anything is written, files untouched.
     stamp = out.stat().st_mtime_ns
     assert cli_main(argv) == 2

@@ -17,6 +17,7 @@ from types import ModuleType
 
 SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp")]
 NAME = "ovaf_kernels"
+CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno"]
 _STATE: dict[str, object] = {}
 
 
@@ -30,7 +31,7 @@ def build_dir() -> Path:
     root = os.environ.get("OVAF_NATIVE_DIR")  # not $OVAF_CACHE: benches point that at fresh temp folders
     base = Path(root) if root else Path.home() / ".cache" / "ovaf" / "native"
     src = b"".join(p.read_bytes() for p in SOURCES)
-    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    key = hashlib.sha256(src + " ".join(CFLAGS).encode() + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
     return base / f"kernels-{key}"
 
 
@@ -49,7 +50,7 @@ def _build(verbose: bool = False) -> ModuleType:
             return mod
     out.mkdir(parents=True, exist_ok=True)
     return cpp_extension.load(name=NAME, sources=[str(p) for p in SOURCES], build_directory=str(out),
-                              extra_cflags=["-O3", "-fopenmp", "-fno-math-errno"], extra_ldflags=["-fopenmp"], verbose=verbose)
+                              extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=verbose)
 
 
 def kernels(verbose: bool = False) -> ModuleType | None:
