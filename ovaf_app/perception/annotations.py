@@ -317,7 +317,7 @@ def _load_clip(name: str, device: str):
         from . import models
         from ..device import resolve_device
 
-        return models._Clip(name, resolve_device(str(device)), "float32")
+        return models.ClipModel(name, resolve_device(str(device)), "float32")
     except ImportError as exc:
         raise OvafError(f"CLIP crop embeddings ({name}) need ovaf_app.perception.models and transformers "
                         f"({exc}); leave 'clip' unset for the text-embedding substitute") from None

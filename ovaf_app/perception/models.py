@@ -441,7 +441,10 @@ class _Segmenter:
 
 
 # ----------------------------------------------------------------------------------------------------- CLIP
-class _Clip:
+class ClipModel:
+    """A CLIP checkpoint (hub name or local folder) with its processor: `embed_images(crops, batch)` gives
+    L2-normalised image embeddings (the labellers' crop embeddings); ClipTextEncoder uses its text tower."""
+
     KINDS = {"clip": "CLIPModel"}
 
     def __init__(self, name: str, device: str, dtype: str, tokenizer: bool = False, processor: bool = True):
@@ -471,7 +474,7 @@ class ClipTextEncoder:
 
     _instances: dict[tuple[str, str], "ClipTextEncoder"] = {}
 
-    def __init__(self, clip: _Clip, name: str):
+    def __init__(self, clip: ClipModel, name: str):
         self._clip, self.name, self.dim = clip, f"clip:{name}", clip.dim
         self._cache: dict[str, np.ndarray] = {}
 
@@ -483,7 +486,7 @@ class ClipTextEncoder:
         name = name[5:] if name.startswith("clip:") else name
         dev = resolve_device(device)
         if (name, dev) not in cls._instances:
-            cls._instances[(name, dev)] = cls(_Clip(name, dev, "float32", tokenizer=True, processor=True), name)
+            cls._instances[(name, dev)] = cls(ClipModel(name, dev, "float32", tokenizer=True, processor=True), name)
         return cls._instances[(name, dev)]
 
     def encode(self, texts: list[str]) -> np.ndarray:
@@ -552,7 +555,7 @@ class ModelLabeler:
         dt, bs = self.cfg["dtype"], self.cfg["batch_sizes"]
         self.detector = _Detector(self.cfg["detector"], self.device, dt, self.queries, query_object)
         self.segmenter = _Segmenter(self.cfg["segmenter"], self.device, dt, bs["segmenter"])
-        self.clip = _Clip(self.cfg["clip"], self.device, dt)
+        self.clip = ClipModel(self.cfg["clip"], self.device, dt)
         sr, min_size = str(self.cfg["superres"]), int(self.cfg["superres_min_size"])
         if sr in CLASSICAL:
             self.upscaler = ClassicalUpscaler(sr, min_size)
