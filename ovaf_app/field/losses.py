@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from . import native
+
 
 def info_nce(pred: torch.Tensor, labels: torch.Tensor, table: torch.Tensor, logit_scale: torch.Tensor,
              weights: torch.Tensor | None = None, symmetric: bool = True) -> torch.Tensor:
@@ -75,7 +77,36 @@ def head_losses(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor, ta
 
 def info_nce_from_cosines(cos: torch.Tensor, inv: torch.Tensor, logit_scale: torch.Tensor,
                           weights: torch.Tensor | None = None, symmetric: bool = True) -> torch.Tensor:
-    """The loss from point-label cosines (n, U) and each point's label column `inv` (n,)."""
+    """The loss from point-label cosines (n, U) and each point's label column `inv` (n,).
+
+    On CPU (float32) a compiled kernel (csrc/losses.cpp) computes it with its gradient in one pass;
+    `info_nce_torch` is the tensor version (other devices, and the reference the tests compare with).
+    """
+    if (cos.device.type == "cpu" and cos.dtype == torch.float32 and cos.shape[0] > 0 and cos.shape[1] > 0
+            and 0 < float(logit_scale.detach()) <= 40.0  # the kernel's exp range (the init scale is 1/0.07 = 14.3)
+            and (weights is None or not weights.requires_grad) and native.kernels() is not None):
+        return _NativeInfoNCE.apply(cos, inv, logit_scale, weights, symmetric)
+    return info_nce_torch(cos, inv, logit_scale, weights, symmetric)
+
+
+class _NativeInfoNCE(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, cos, inv, logit_scale, weights, symmetric):
+        w = weights.detach() if weights is not None else cos.new_empty(0)
+        loss, dcos, dscale = native.kernels().info_nce_forward(cos.detach(), inv, float(logit_scale.detach()), w, symmetric)
+        ctx.save_for_backward(dcos, dscale)
+        ctx.scale_shape = logit_scale.shape
+        return loss
+
+    @staticmethod
+    def backward(ctx, g):
+        dcos, dscale = ctx.saved_tensors
+        return g * dcos, None, (g * dscale).reshape(ctx.scale_shape), None, None
+
+
+def info_nce_torch(cos: torch.Tensor, inv: torch.Tensor, logit_scale: torch.Tensor,
+                   weights: torch.Tensor | None = None, symmetric: bool = True) -> torch.Tensor:
+    """Tensor implementation of `info_nce_from_cosines`."""
     s = logit_scale * cos
     u = s.shape[1]
     pos = s.gather(1, inv[:, None]).squeeze(1)

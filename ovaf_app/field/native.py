@@ -15,9 +15,9 @@ import warnings
 from pathlib import Path
 from types import ModuleType
 
-SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp")]
+SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp", "losses.cpp")]
 NAME = "ovaf_kernels"
-CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno"]
+CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
 _STATE: dict[str, object] = {}
 
 

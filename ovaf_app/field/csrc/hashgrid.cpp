@@ -270,7 +270,12 @@ std::vector<at::Tensor> attention_forward(at::Tensor t0, at::Tensor nb, at::Tens
 std::vector<at::Tensor> attention_backward(at::Tensor gU, at::Tensor t0, at::Tensor nb, at::Tensor pos,
                                            at::Tensor he, at::Tensor R, at::Tensor A);
 
+// losses.cpp
+std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double scale, at::Tensor weights,
+                                         bool symmetric);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("info_nce_forward", &info_nce_forward, "grouped InfoNCE with its gradients (CPU)");
   m.def("attention_forward", &attention_forward, "centre-query token attention mixing, forward (CPU)");
   m.def("attention_backward", &attention_backward, "centre-query token attention mixing, backward (CPU)");
   m.def("encode_forward", &encode_forward, "hash-grid encoding, forward (CPU)");

@@ -1,4 +1,5 @@
-"""The field's token attention: the folded fast path (compiled kernel and tensor code) equals the plain one."""
+"""Compiled field kernels against their tensor references: the folded token attention and the grouped InfoNCE.
+(The hash-grid kernels are checked in test_hashgrid.py.)"""
 from __future__ import annotations
 
 import pytest
@@ -6,6 +7,7 @@ import torch
 
 from ovaf_app.field import native
 from ovaf_app.field.attention import TokenAttention
+from ovaf_app.field.losses import info_nce_from_cosines, info_nce_torch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -66,3 +68,25 @@ def test_attention_weights_follow_the_scores():
     neigh[0, 1, 1] = 3.0   # orthogonal: score 0
     out = att.fuse(centre, neigh, torch.zeros(3, 8), None) - centre
     assert out[0, 0] > 2.0 and out[0, 1] < 0.1
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+@pytest.mark.parametrize("weighted", [True, False])
+@pytest.mark.parametrize("labels", ["mixed", "one"])
+def test_info_nce_kernel_equals_tensor_loss_and_gradients(symmetric, weighted, labels):
+    if native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    g = torch.Generator().manual_seed(2)
+    n, u = 300, (7 if labels == "mixed" else 1)
+    cos = (torch.rand(n, u, generator=g) * 2 - 1).requires_grad_(True)
+    inv = torch.randint(u, (n,), generator=g)
+    inv[:5] = 0  # label 0 present (a one-label batch: no negatives at all, the column term is 0)
+    w = torch.rand(n, generator=g) if weighted else None
+    scale = torch.tensor(14.0, requires_grad=True)
+    fast = info_nce_from_cosines(cos, inv, scale, w, symmetric)
+    ref = info_nce_torch(cos, inv, scale, w, symmetric)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)
+    ga = torch.autograd.grad(fast * 3.0, (cos, scale))
+    gb = torch.autograd.grad(ref * 3.0, (cos, scale))
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
