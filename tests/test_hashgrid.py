@@ -150,7 +150,9 @@ def test_sparse_gradient_and_optimiser_touch_only_used_rows(use_native):
 def test_compiled_kernels_are_built_where_a_compiler_exists():
     if shutil.which("c++") is None and shutil.which("g++") is None:
         pytest.skip("no C++ compiler on this machine: the tensor path is used")
-    assert native.enabled() and native.kernels() is not None
+    if not native.enabled():
+        pytest.skip("compiled kernels switched off (OVAF_NATIVE=0)")
+    assert native.kernels() is not None
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(features=4, levels=5, finest_resolution=40),

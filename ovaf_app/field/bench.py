@@ -3,7 +3,8 @@
 Keys: hashgrid_train_points_per_s (forward + backward + optimiser step of the default field at batch 8192 on
 a synthetic room-sized labelset, median of repeats), hashgrid_train_points_per_s_1thread (same with one
 intra-op thread), hashgrid_train_points_per_cpu_s_1thread (per process-CPU second: robust to other load on
-a shared machine), cpu_load_1min (the load the figures were measured under), train_seconds_kitchen (default training of the sample kitchen until within 2 mIoU points
+a shared machine), cpu_load_1min (the load the figures were measured under), field_kernels ("compiled" or
+"torch": which implementation ran, see field/native.py), train_seconds_kitchen (default training of the sample kitchen until within 2 mIoU points
 of its final quality), kitchen_final_miou, peak_rss_mb_pipeline, and field_curve_png (mIoU vs seconds).
 Stages that do not exist yet in this build report a *_skipped key instead.
 """
@@ -139,8 +140,11 @@ def run(quick: bool = False) -> dict:
     reps = 3 if quick else 9
     wall, _ = train_throughput(cfg, repeats=reps)
     wall1, cpu1 = train_throughput(cfg, repeats=reps, threads=1)
+    from . import native
+
     res: dict = {"hashgrid_train_points_per_s": round(wall), "hashgrid_train_points_per_s_1thread": round(wall1),
-                 "hashgrid_train_points_per_cpu_s_1thread": round(cpu1), "cpu_load_1min": round(_load(), 2)}
+                 "hashgrid_train_points_per_cpu_s_1thread": round(cpu1), "cpu_load_1min": round(_load(), 2),
+                 "field_kernels": "compiled" if native.kernels() is not None else "torch"}
     if quick:
         res["train_seconds_kitchen_skipped"] = "quick run"
         return res
