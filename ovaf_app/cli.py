@@ -26,6 +26,8 @@ COMMANDS = {
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ovaf", description="Open-vocabulary affordance fields for RGB-D scenes.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="CPU threads for torch (default: all cores; 1 is faster on a busy shared machine)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -34,17 +36,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_words(argv: list[str]) -> list[str]:
+    """argv without the global options (--debug, --threads N): empty means "open the GUI"."""
+    words, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--threads":
+            skip = True
+        elif a != "--debug" and not a.startswith("--threads="):
+            words.append(a)
+    return words
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     parser = build_parser()
-    if not [a for a in argv if a != "--debug"]:
+    if not _command_words(argv):
         argv = [*argv, "gui"]
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
+    if args.threads is not None:
+        if args.threads < 1:
+            print("ovaf: error: --threads must be >= 1", file=sys.stderr)
+            return 2
+        import torch
+
+        torch.set_num_threads(args.threads)
     from .errors import OvafError
 
     try:
