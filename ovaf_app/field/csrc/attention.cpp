@@ -18,6 +18,13 @@ void check(const at::Tensor& t, int64_t dim, const char* name) {
               name, " must be a contiguous CPU float32 tensor of dim ", dim);
 }
 
+inline float dot(const float* __restrict__ a, const float* __restrict__ b, int64_t D) {
+  float s = 0.0f;
+#pragma omp simd reduction(+ : s)
+  for (int64_t d = 0; d < D; ++d) s += a[d] * b[d];
+  return s;
+}
+
 // Tokens of point n into buf (S x D).
 inline void tokens(const float* t0, const float* nb, const float* pos, const float* he, int64_t K, int64_t D,
                    float* buf) {
@@ -59,12 +66,8 @@ std::vector<at::Tensor> attention_forward(at::Tensor t0, at::Tensor nb, at::Tens
         float* __restrict__ a = AA + (n * H + h) * S;
         float mx = -INFINITY;
         for (int64_t j = 0; j < S; ++j) {
-          const float* t = buf.data() + j * D;
-          float s = 0.0f;
-#pragma omp simd reduction(+ : s)
-          for (int64_t d = 0; d < D; ++d) s += t[d] * r[d];
-          a[j] = s;
-          mx = std::max(mx, s);
+          a[j] = dot(buf.data() + j * D, r, D);
+          mx = std::max(mx, a[j]);
         }
         float z = 0.0f;
         for (int64_t j = 0; j < S; ++j) z += (a[j] = std::exp(a[j] - mx));
@@ -110,12 +113,8 @@ std::vector<at::Tensor> attention_backward(at::Tensor gU, at::Tensor t0, at::Ten
         const float* a = AA + (n * H + h) * S;
         float m = 0.0f;
         for (int64_t j = 0; j < S; ++j) {
-          const float* t = buf.data() + j * D;
-          float s = 0.0f;
-#pragma omp simd reduction(+ : s)
-          for (int64_t d = 0; d < D; ++d) s += g[d] * t[d];
-          ga[j] = s;
-          m += a[j] * s;
+          ga[j] = dot(g, buf.data() + j * D, D);
+          m += a[j] * ga[j];
         }
         float* __restrict__ dr = DR + (n * H + h) * D;
         for (int64_t d = 0; d < D; ++d) dr[d] = 0.0f;
