@@ -126,18 +126,10 @@ class OvafWindow:
         panel.add_child(self.threshold_slider)
 
         grid = gui.VGrid(2, 0.4 * em)
-        grid.add_child(gui.Label("Colours"))
-        self.color_combo = gui.Combobox()
-        for m in COLOR_MODES:
-            self.color_combo.add_item(COLOR_LABELS[m])
-        self.color_combo.set_on_selection_changed(self._on_color_mode)
-        grid.add_child(self.color_combo)
-        grid.add_child(gui.Label("Grasp targets"))
-        self.target_combo = gui.Combobox()
-        for s in TARGET_STYLES:
-            self.target_combo.add_item(TARGET_LABELS[s])
-        self.target_combo.set_on_selection_changed(self._on_target_style)
-        grid.add_child(self.target_combo)
+        self.color_combo = _labelled_combo(gui, grid, "Colours", [COLOR_LABELS[m] for m in COLOR_MODES],
+                                           self._on_color_mode)
+        self.target_combo = _labelled_combo(gui, grid, "Grasp targets", [TARGET_LABELS[s] for s in TARGET_STYLES],
+                                            self._on_target_style)
         grid.add_child(gui.Label("Point size"))
         self.point_slider = gui.Slider(gui.Slider.INT)
         self.point_slider.set_limits(1, 10)
@@ -775,6 +767,17 @@ class OvafWindow:
 
 # --- helpers ----------------------------------------------------------------------------------------
 PICK_LINES, STATUS_LINES = 6, 4
+
+
+def _labelled_combo(gui, grid, label: str, items: list[str], on_change: Callable) -> Any:
+    """A label and a combobox of `items` added to a two-column grid; returns the combobox."""
+    grid.add_child(gui.Label(label))
+    combo = gui.Combobox()
+    for text in items:
+        combo.add_item(text)
+    combo.set_on_selection_changed(on_change)
+    grid.add_child(combo)
+    return combo
 
 
 def _lines(text: str, n: int) -> str:
