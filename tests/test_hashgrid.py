@@ -183,3 +183,16 @@ def test_encoding_is_deterministic():
         grid(x).square().sum().backward()
         SparseRowAdam([grid.table]).step()
     assert torch.equal(a.table, b.table)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_encoding_equals_cpu():
+    g = make_grid()
+    x = points(500, seed=4)
+    cpu = g(x)
+    gc = make_grid().cuda()
+    torch.testing.assert_close(gc(x.cuda()).cpu(), cpu, rtol=1e-5, atol=1e-6)
+    wts = torch.randn_like(cpu)
+    ga, = torch.autograd.grad((g(x) * wts).sum(), g.table)
+    gb, = torch.autograd.grad((gc(x.cuda()) * wts.cuda()).sum(), gc.table)
+    torch.testing.assert_close(gb.to_dense().cpu(), ga.to_dense(), rtol=1e-4, atol=1e-5)
