@@ -41,6 +41,25 @@ def build_config(args: argparse.Namespace):
     return cfg.replace(**overrides) if overrides else cfg
 
 
+def busy_machine_hint() -> str | None:
+    """A note when other work already keeps the cores busy and torch would use several threads: its
+    thread barriers then wait on the other processes (2-thread training measured 20x slower than 1 thread
+    beside another busy process on a 2-core machine)."""
+    import os
+
+    import torch
+
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        return None
+    cores, threads = os.cpu_count() or 1, torch.get_num_threads()
+    if threads > 1 and load > 0.75 * cores:
+        return (f"ovaf train: note: the machine is busy (load {load:.1f} on {cores} cores); if training is slow, "
+                f"`ovaf --threads 1 train ...` avoids waiting on the other work")
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from ..field.features import features_path_for
     from ..field.train import train_field
@@ -56,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
     except ImportError:
         raise OvafError("the perception stage (ovaf_app.perception.pipeline) is not available in this build") from None
     labels = ensure_labels(store, labeler=args.labeler, progress=not args.quiet)
+    hint = busy_machine_hint()
+    if hint and not args.quiet:
+        print(hint, file=sys.stderr)
     train_field(store, labels, out, cfg, device=args.device, progress=not args.quiet, resume=args.resume)
     from ..field.io import read_field_meta
 
