@@ -284,6 +284,74 @@ def test_variants_build_train_and_load(tmp_path, variant):
     assert hasattr(model, "attn") == (variant == "affordance_only" or variant == "visual_only")
 
 
+def test_features_are_the_posterior_mean_of_the_label_embeddings(trained, tmp_path):
+    _, store, labels, out, _ = trained
+    model, meta = load_field(out, store)
+    table = torch.nn.functional.normalize(torch.as_tensor(labels.aff_emb), dim=1)
+    torch.testing.assert_close(model.labels_affordance, table)  # stored in the field file
+    assert model.labels_visual.shape == (2, 16)
+    pts = torch.as_tensor(labels.xyz[::7])
+    dec = model.features(pts)["affordance"]
+    with torch.no_grad():
+        raw = torch.nn.functional.normalize(model(pts)["affordance"], dim=1)
+        want = torch.nn.functional.normalize(torch.softmax(model.logit_scale() * raw @ table.T, 1) @ table, dim=1)
+    torch.testing.assert_close(dec, want)
+    # Decoding sharpens: decoded features sit closer to their label's embedding than the raw outputs do.
+    lab = torch.as_tensor(labels.aff_id[::7]).long()
+    assert (dec * table[lab]).sum(1).mean() > (raw * table[lab]).sum(1).mean()
+    # A field file without label tables (older version) loads and gives its raw outputs.
+    from safetensors.torch import load_file, save_file
+    from safetensors import safe_open
+    w = {k: v for k, v in load_file(str(out)).items() if not k.startswith("labels_")}
+    with safe_open(str(out), framework="pt") as fh:
+        header = fh.metadata()
+    old = tmp_path / "old.ovaf"
+    save_file(w, str(old), metadata=header)
+    m_old, _ = load_field(old, store)
+    assert m_old.labels_affordance.shape[0] == 0
+    torch.testing.assert_close(m_old.features(pts)["affordance"], raw)
+    # decode_labels=False gives the raw outputs too.
+    cfg = model.config.replace(decode_labels=False)
+    m_raw = type(model)(cfg, tuple(meta["bounds"]), 16, 24)
+    m_raw.load_state_dict(model.state_dict())
+    torch.testing.assert_close(m_raw.features(pts)["affordance"], raw)
+
+
+def test_weight_average_is_written_and_resumes_exactly(tmp_path):
+    labels = make_labels(6, 600)
+    store = make_store(tmp_path, labels)
+    cfg = tiny(max_steps=40, min_steps=40, eval_every=20, checkpoint_every=1000, ema_decay=0.9)
+
+    def boom(step, seconds, cache):
+        if step == 20:
+            raise KeyboardInterrupt
+
+    out = tmp_path / "e.ovaf"
+    with pytest.raises(KeyboardInterrupt):
+        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=boom)
+    train_field(store, labels, out, cfg, device="cpu", progress=False, resume=True)
+    ref = train_field(store, labels, tmp_path / "ref.ovaf", cfg, device="cpu", progress=False)
+    plain = train_field(store, labels, tmp_path / "plain.ovaf", cfg.replace(ema_decay=0.0), device="cpu",
+                        progress=False)
+    from safetensors.torch import load_file
+    wa, wb, wp = load_file(str(out)), load_file(str(ref)), load_file(str(plain))
+    for k in wb:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+    assert not torch.equal(wb["mlp.0.weight"], wp["mlp.0.weight"])  # the average, not the last step
+
+
+def test_balanced_sampling_gives_small_labels_a_larger_share():
+    from ovaf_app.field.train import draw_batch, sampling_probs
+    aff = np.repeat([0, 1, 2], [9000, 900, 100])
+    assert sampling_probs(aff, 0.0) is None
+    g = torch.Generator().manual_seed(0)
+    share = lambda p: np.bincount(aff[draw_batch(len(aff), 20000, p, g).numpy()], minlength=3) / 20000  # noqa: E731
+    uniform, half = share(None), share(sampling_probs(aff, 0.5))
+    np.testing.assert_allclose(uniform, [0.9, 0.09, 0.01], atol=0.01)
+    want = np.sqrt([9000, 900, 100]) / np.sqrt([9000, 900, 100]).sum()  # share ~ count^(1 - power)
+    np.testing.assert_allclose(half, want, atol=0.015)
+
+
 # --- field file -------------------------------------------------------------------------------------------
 def test_field_file_round_trip_and_mismatch_errors(trained, tmp_path):
     _, store, labels, out, _ = trained

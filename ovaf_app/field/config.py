@@ -31,6 +31,8 @@ class FieldConfig:
     log2_table: int = 18
     base_resolution: int = 16
     finest_resolution: int = 256  # 512 fits the label noise: kitchen mIoU 56.0 -> 57.8 at 256
+    #                               (re-checked with balanced sampling + decoding, seeds 0/1, kitchen / lab:
+    #                               512: 57.5 / 64.4, 256: 58.6 / 63.8)
     # Spherical neighbourhood: K fixed offsets on a sphere of `radius` metres, encoded with the coarsest
     # `neighbour_levels` levels (cells wider than ~radius/2 carry the neighbourhood context).
     radius: float = 0.1
@@ -44,6 +46,11 @@ class FieldConfig:
     alpha: float = 1.0
     beta: float = 1.0
     heat_weight: float = 1.0
+    # True: training feeds the *label* heat to the heat embedding (teacher forcing), while queries feed the heat
+    # head's prediction; False (default): training feeds the (detached) prediction too, so the network never
+    # learns to lean on an input it will not get at query time. Seeds 0-3, kitchen / lab mIoU (sample_power 0.3,
+    # decoded): teacher 59.1 / 63.4 (accuracy 0.73 / 0.79), predicted 60.0 / 65.9 (0.78 / 0.81).
+    teacher_heat: bool = False
     # + align_weight * (alpha * mean w (1 - cos(f_a, T)) + beta * mean (1 - cos(f_i, T))): pulls the features onto
     # their labels' text embeddings (queries are new texts); kitchen mIoU 37 -> 53 at 20 (5: 52, 60: 49).
     align_weight: float = 20.0
@@ -51,14 +58,26 @@ class FieldConfig:
     visual_points: int = 1024       # points per batch that enter the visual loss (its cost grows with detections)
     visual_merge_cos: float = 0.95  # detections with embeddings this similar count as one label (not negatives)
     init_temperature: float = 0.07
+    # Query-time features = posterior mean of the training labels' embeddings under the field's own classifier
+    # softmax(s cos) (model.py); False: the raw head outputs. Seeds 0/1, kitchen / lab mIoU: raw 57.7 / 56.2,
+    # decoded 58.9 / 59.3 (sample_power 0).
+    decode_labels: bool = True
     max_logit_scale: float = 100.0
     # Training.
     batch: int = 8192
+    # Batches draw point i with probability ~ count(label_i)^-sample_power (0 = uniform): a label's share of
+    # the batch ~ count^(1 - sample_power), so small parts (handles, switches, blades) are not swamped by door
+    # panels and table tops. Mean of seeds 0/1, kitchen / lab mIoU (with decode_labels): 0: 58.9 / 59.3,
+    # 0.3: 58.6 / 63.8; 0.5 (raw features): 57.5 / 60.8 vs 0: 57.7 / 56.2; 0.7: kitchen 52.8 (seed 0).
+    sample_power: float = 0.3
     max_steps: int = 300     # sample kitchen: mIoU 49.5 / 54.3 / 57.8 at steps 100 / 200 / 300; 500 steps: no gain
+    #                          (again with sample_power 0.3 + decoding: 600 steps 58.4 / 63.4 vs 300: 58.6 / 63.8)
     min_steps: int = 150
     lr_grid: float = 3e-2   # 1e-2 / 2e-3 converged too slowly for 300 steps (mIoU 53 vs 56)
     lr: float = 5e-3
     weight_decay: float = 0.0
+    ema_decay: float = 0.0          # > 0: the field is the moving average of the weights (train.WeightAverage);
+    #                                 0.95, seeds 0-3 (teacher heat): kitchen 59.3 vs 59.1, lab 63.4 vs 63.4
     seed: int = 0
     check_every: int = 50           # steps between plateau checks
     patience: int = 4               # checks without relative improvement > plateau_tol stop training

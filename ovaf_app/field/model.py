@@ -11,8 +11,18 @@ Per point p:
   temperature  a learnable log logit scale, init ln(1/0.07), clamped to <= ln 100.
 
 The heatmap value h at any point: a small head predicts h from enc(p) (trained with MSE against the label
-heat). Training feeds the *label* heat to the affordance embedding (teacher forcing); at query time the
-head's prediction feeds it, so the field is defined everywhere, including points it never saw.
+heat); its (detached) prediction feeds the affordance embedding, at query time and, by default, in training
+too (config `teacher_heat` = True feeds the label heat in training instead), so the field is defined
+everywhere, including points it never saw, and is trained on the input it is queried with.
+
+Query-time decoding (`features`, config `decode_labels`): the contrastive training makes each head a
+classifier over its training labels, p(c | p) = softmax_c(s cos(f(p), e_c)) with the learned logit scale s.
+The cached feature is the posterior mean of the label embeddings, normalise(sum_c p(c | p) e_c), instead of
+the raw output f(p): where the field is sure, the feature is its label's embedding exactly (the raw output
+only approaches it, by a different amount per point), and the interpolated blends at part boundaries are
+pushed to one side, so each part's scores form one tight histogram bump the automatic threshold can
+isolate. The label tables (normalised affordance embeddings, visual detection-group embeddings) are
+buffers of the field file; a field without them (older files) returns its raw outputs.
 """
 from __future__ import annotations
 
@@ -61,6 +71,25 @@ class AffordanceField(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU())
         self.out_heads = nn.ModuleDict({h: nn.Linear(c.hidden, self.dims[h]) for h in c.heads_out})
         self.log_scale = nn.Parameter(torch.tensor(math.log(1.0 / c.init_temperature)))
+        for h in c.heads_out:  # set by set_label_tables; sized by the file when loading (see _load_from_state_dict)
+            self.register_buffer(f"labels_{h}", torch.zeros(0, self.dims[h]))
+
+    def set_label_tables(self, tables: dict[str, torch.Tensor]) -> None:
+        """The training labels' embeddings per head (rows normalised here), used by query-time decoding."""
+        for h in self.heads:
+            if h in tables:
+                t = F.normalize(torch.as_tensor(tables[h], dtype=torch.float32), dim=1)
+                setattr(self, f"labels_{h}", t.to(self.log_scale.device))
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        for h in self.out_heads:
+            key = f"{prefix}labels_{h}"
+            if key not in state_dict:  # a field file from before the tables were stored: raw outputs
+                state_dict[key] = torch.zeros(0, self.dims[h])
+            setattr(self, f"labels_{h}", torch.zeros_like(state_dict[key], device=self.log_scale.device))
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
 
     @property
     def heads(self) -> tuple[str, ...]:
@@ -110,9 +139,17 @@ class AffordanceField(nn.Module):
             out["heat"] = heat_pred
         return out
 
+    def decode(self, name: str, f: torch.Tensor) -> torch.Tensor:
+        """Unit posterior-mean label embeddings for unit head outputs `f` (f itself without label tables)."""
+        table = getattr(self, f"labels_{name}")
+        if not self.config.decode_labels or table.shape[0] == 0:
+            return f
+        post = torch.softmax(self.logit_scale() * (f @ table.T), dim=1)
+        return F.normalize(post @ table, dim=1)
+
     @torch.no_grad()
     def features(self, xyz: torch.Tensor, batch: int = 65536) -> dict[str, torch.Tensor]:
-        """L2-normalised head outputs at arbitrary points (query time: predicted heat), batched, no grad."""
+        """L2-normalised head features at arbitrary points (query time: predicted heat, `decode`d), batched."""
         was = self.training
         self.eval()
         outs: dict[str, list[torch.Tensor]] = {h: [] for h in (*self.heads, "heat") if h != "heat" or self.config.uses_heat}
@@ -121,6 +158,6 @@ class AffordanceField(nn.Module):
             o = self(xyz[s:s + batch].to(dev, torch.float32))
             for k in outs:
                 v = o[k]
-                outs[k].append((F.normalize(v, dim=1) if k != "heat" else v).cpu())
+                outs[k].append((self.decode(k, F.normalize(v, dim=1)) if k != "heat" else v).cpu())
         self.train(was)
         return {k: torch.cat(v) if v else torch.zeros(0) for k, v in outs.items()}

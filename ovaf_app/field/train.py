@@ -1,16 +1,21 @@
 """Train the affordance field of a scene from its LabelSet, then write the .ovaf file and the feature cache.
 
 Seeded and deterministic on CPU (batches are drawn from a seeded generator). Each step draws `batch`
-random labelled points; the affordance loss uses every point, the visual loss the first `visual_points`
-of them that lie in a detection (det_id >= 0), the heat head an MSE against the label heat (which is
-teacher-forced into the affordance embedding); both heads also get an alignment term (1 - cosine to their
-label's embedding, weight `align_weight`) so their features sit on the text embeddings queries compare with.
-Training stops at `max_steps` or when the mean loss of a `check_every`-step window has not improved by `plateau_tol` (relative) for `patience` windows.
+labelled points, point i with probability ~ count(label_i)^-sample_power (label-balanced: small parts
+are not swamped by large surfaces); the affordance loss uses every point, the visual loss the first
+`visual_points` of them that lie in a detection (det_id >= 0), the heat head an MSE against the label heat
+(its detached prediction feeds the affordance embedding, or the label heat with `teacher_heat`); both heads
+also get an alignment term (1 - cosine to their label's embedding, weight `align_weight`) so their features
+sit on the text embeddings queries compare with. The label embedding tables are stored in the field for
+query-time decoding (model.py). With `ema_decay` > 0 the written field is the moving average of the weights.
+Training stops at `max_steps` or when the mean loss of a `check_every`-step window has not improved by
+`plateau_tol` (relative) for `patience` windows.
 A checkpoint beside the field (`FIELD.ovaf.ckpt`) is written every `checkpoint_every` steps and on any
 interruption; `resume=True` continues from it; it is removed once the field is complete.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -103,9 +108,14 @@ def field_meta(store, labels: LabelSet, cfg: FieldConfig, bounds) -> dict[str, A
     }
 
 
-def build_model(cfg: FieldConfig, labels: LabelSet, bounds, device: str) -> AffordanceField:
+def build_model(cfg: FieldConfig, labels: LabelSet, bounds, device: str,
+                data: "TrainData | None" = None) -> AffordanceField:
+    """A fresh seeded field; with `data`, its label tables (the decoding targets) are set."""
     torch.manual_seed(cfg.seed)
-    return AffordanceField(cfg, bounds, int(labels.det_emb.shape[1]), int(labels.aff_emb.shape[1])).to(device)
+    model = AffordanceField(cfg, bounds, int(labels.det_emb.shape[1]), int(labels.aff_emb.shape[1])).to(device)
+    if data is not None:
+        model.set_label_tables({"affordance": data.aff_table, "visual": data.det_table})
+    return model
 
 
 def make_optimisers(model: AffordanceField, cfg: FieldConfig) -> list[torch.optim.Optimizer]:
@@ -120,7 +130,7 @@ def train_step(model: AffordanceField, data: TrainData, idx: torch.Tensor, cfg: 
     """One forward/backward/update on the points `idx`; returns the loss terms."""
     heads = model.heads
     heat = data.heat[idx]
-    h, heat_pred = model.trunk(data.xyz[idx], heat if cfg.uses_heat else None)
+    h, heat_pred = model.trunk(data.xyz[idx], heat if cfg.uses_heat and cfg.teacher_heat else None)
     scale = model.logit_scale()
     la = lv = lh = align = None
     if "affordance" in heads and cfg.alpha:
@@ -146,6 +156,60 @@ def train_step(model: AffordanceField, data: TrainData, idx: torch.Tensor, cfg: 
     loss, la, lv, lh = (None if t is None else t.detach() for t in (loss, la, lv, lh))
     return {"loss": float(loss), "La": float(la) if la is not None else 0.0, "Lv": float(lv) if lv is not None else 0.0,
             "Lh": float(lh) if lh is not None else 0.0}
+
+
+class WeightAverage:
+    """Exponential moving average of every parameter (decay d per step): the field is the average of the
+    last ~1/(1-d) steps' weights, which damps the step-to-step jitter that noisy labels cause."""
+
+    def __init__(self, model: AffordanceField, decay: float):
+        self.decay = float(decay)
+        self.shadow = {n: p.detach().clone() for n, p in model.named_parameters()}
+
+    @torch.no_grad()
+    def update(self, model: AffordanceField) -> None:
+        for n, p in model.named_parameters():
+            self.shadow[n].lerp_(p.detach(), 1.0 - self.decay)
+
+    @torch.no_grad()
+    def copy_to(self, model: AffordanceField) -> None:
+        for n, p in model.named_parameters():
+            p.copy_(self.shadow[n])
+
+    @contextlib.contextmanager
+    def applied(self, model: AffordanceField):
+        """The averaged weights inside the block, the training weights again after it."""
+        keep = {n: p.detach().clone() for n, p in model.named_parameters()}
+        self.copy_to(model)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n, p in model.named_parameters():
+                    p.copy_(keep[n])
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return dict(self.shadow)
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        for n, t in state.items():
+            self.shadow[n].copy_(t)
+
+
+def sampling_probs(aff_id: np.ndarray, power: float) -> torch.Tensor | None:
+    """Per-point draw probabilities ~ count(label)^-power (float64 tensor), or None for uniform draws."""
+    if not power or len(aff_id) == 0:
+        return None
+    _, inv, cnt = np.unique(np.asarray(aff_id, np.int64), return_inverse=True, return_counts=True)
+    p = cnt[inv.reshape(-1)].astype(np.float64) ** -float(power)
+    return torch.as_tensor(p / p.sum())
+
+
+def draw_batch(n: int, batch: int, probs: torch.Tensor | None, gen: torch.Generator) -> torch.Tensor:
+    """Point indices of one batch, with replacement (resumable exactly from the generator state)."""
+    if probs is None:
+        return torch.randint(n, (batch,), generator=gen)
+    return torch.multinomial(probs, batch, replacement=True, generator=gen)
 
 
 def compute_features(model: AffordanceField, xyz: np.ndarray, meta: dict[str, Any], cfg: FieldConfig,
@@ -192,20 +256,23 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     bounds = scene_bounds(store, labels, cfg.radius)
     meta = field_meta(store, labels, cfg, bounds)
     data = TrainData.build(labels, cfg, dev)
-    model = build_model(cfg, labels, bounds, dev)
+    model = build_model(cfg, labels, bounds, dev, data)
     optimisers = make_optimisers(model, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
+    ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
     st: dict[str, Any] = {"step": 0, "window": [], "best": float("inf"), "bad": 0, "seconds": 0.0, "done": False}
     ckpt = checkpoint_path(out)
     if resume and ckpt.is_file():
-        st = _restore(ckpt, cfg, meta, model, optimisers, gen)
+        st = _restore(ckpt, cfg, meta, model, optimisers, gen, ema)
 
     def checkpoint() -> None:
         save_checkpoint(ckpt, {"config": cfg.to_dict(), "scene_fingerprint": meta["scene_fingerprint"],
                                "model": model.state_dict(), "optimisers": [o.state_dict() for o in optimisers],
-                               "generator": gen.get_state(), "state": dict(st)})
+                               "generator": gen.get_state(), "state": dict(st),
+                               **({"ema": ema.state_dict()} if ema is not None else {})})
 
     n = len(labels)
+    probs = sampling_probs(np.asarray(labels.aff_id), cfg.sample_power)
     cloud_xyz = store.cloud().xyz if store is not None else labels.xyz
     bar = None
     if progress:
@@ -215,10 +282,12 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     try:
         t0 = time.perf_counter() - st["seconds"]
         while not st["done"] and st["step"] < cfg.max_steps:
-            idx = torch.randint(n, (cfg.batch,), generator=gen).to(dev)  # with replacement: resumable exactly
+            idx = draw_batch(n, cfg.batch, probs, gen).to(dev)
             terms = train_step(model, data, idx, cfg, optimisers)
             if not math.isfinite(terms["loss"]):
                 raise FloatingPointError(f"training diverged at step {st['step']} (loss {terms['loss']})")
+            if ema is not None:
+                ema.update(model)
             st["step"] += 1
             st["window"].append(terms["loss"])
             if bar is not None:
@@ -235,7 +304,8 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
             st["seconds"] = time.perf_counter() - t0
             if eval_callback is not None and st["step"] % cfg.eval_every == 0:
                 t_cb = time.perf_counter()
-                eval_callback(st["step"], st["seconds"], compute_features(model, cloud_xyz, meta, cfg))
+                with (ema.applied(model) if ema is not None else contextlib.nullcontext()):
+                    eval_callback(st["step"], st["seconds"], compute_features(model, cloud_xyz, meta, cfg))
                 model.train()
                 t0 += time.perf_counter() - t_cb  # callback time is not training time
             if st["step"] % cfg.checkpoint_every == 0:
@@ -249,6 +319,8 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
         if bar is not None:
             bar.close()
     meta.update(steps=st["step"], train_seconds=round(st["seconds"], 2))
+    if ema is not None:
+        ema.copy_to(model)  # the field is the averaged weights
     cache = compute_features(model, cloud_xyz, meta, cfg)
     cache.save(features_path_for(out))
     save_field(out, model, meta)  # last: an existing field always has its cache
@@ -259,7 +331,8 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
 
 
 def _restore(ckpt: Path, cfg: FieldConfig, meta: dict[str, Any], model: AffordanceField,
-             optimisers: list[torch.optim.Optimizer], gen: torch.Generator) -> dict[str, Any]:
+             optimisers: list[torch.optim.Optimizer], gen: torch.Generator,
+             ema: "WeightAverage | None" = None) -> dict[str, Any]:
     saved = load_checkpoint(ckpt)
     try:
         if _comparable(saved["config"]) != _comparable(cfg.to_dict()):
@@ -270,6 +343,8 @@ def _restore(ckpt: Path, cfg: FieldConfig, meta: dict[str, Any], model: Affordan
         for o, s in zip(optimisers, saved["optimisers"]):
             o.load_state_dict(s)
         gen.set_state(saved["generator"])
+        if ema is not None:
+            ema.load_state_dict(saved["ema"])
         st = dict(saved["state"])
     except InputError:
         raise
