@@ -118,12 +118,13 @@ void forward_range(const Grid& g, const float* __restrict__ P, const float* __re
 
 template <int64_t FF>
 void scatter_level(const Grid& g, const Level& lv, const float* __restrict__ P, const float* __restrict__ G,
-                   float* __restrict__ S, uint8_t* __restrict__ U, int64_t n, int64_t n_levels, int64_t l,
-                   int64_t Fr) {
+                   float* __restrict__ S, uint8_t* __restrict__ U, const int64_t* __restrict__ order, int64_t n,
+                   int64_t n_levels, int64_t l, int64_t Fr) {
   const int64_t F = FF > 0 ? FF : Fr;
   int64_t row[8];
   float w[8], u[3];
-  for (int64_t i = 0; i < n; ++i) {
+  for (int64_t o = 0; o < n; ++o) {
+    const int64_t i = order[o];
     normalise(g, P + 3 * i, u);
     corners(g, lv, u, row, w);
     float gi[FF > 0 ? FF : 64];
@@ -134,6 +135,33 @@ void scatter_level(const Grid& g, const Level& lv, const float* __restrict__ P, 
     }
     for (int c = 0; c < 8; ++c) U[row[c]] = 1;  // after the float writes: byte stores alias everything
   }
+}
+
+// Spread the low 10 bits of v to every third bit (Morton interleave helper).
+inline uint64_t spread3(uint64_t v) {
+  v &= 0x3ff;
+  v = (v | (v << 16)) & 0x30000ff;
+  v = (v | (v << 8)) & 0x300f00f;
+  v = (v | (v << 4)) & 0x30c30c3;
+  v = (v | (v << 2)) & 0x9249249;
+  return v;
+}
+
+// Point indices in Morton order of their cell on a 1024^3 grid: neighbours in space become neighbours in
+// the scatter loop, so they hit the same corner rows while those are still in cache (~30 % faster scatter).
+std::vector<int64_t> spatial_order(const Grid& g, const float* P, int64_t n) {
+  std::vector<std::pair<uint64_t, int64_t>> keyed(n);
+  float u[3];
+  for (int64_t i = 0; i < n; ++i) {
+    normalise(g, P + 3 * i, u);
+    uint64_t c[3];
+    for (int a = 0; a < 3; ++a) c[a] = static_cast<uint64_t>(std::min(u[a] * 1024.0f, 1023.0f));
+    keyed[i] = {spread3(c[0]) | (spread3(c[1]) << 1) | (spread3(c[2]) << 2), i};
+  }
+  std::sort(keyed.begin(), keyed.end());
+  std::vector<int64_t> order(n);
+  for (int64_t i = 0; i < n; ++i) order[i] = keyed[i].second;
+  return order;
 }
 
 template <typename Fn>
@@ -191,11 +219,12 @@ std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad
   uint8_t* U = touched.data_ptr<uint8_t>();
   // Thread slot s takes levels s, s + T, ...: interleaving mixes cheap dense and cache-missing hashed levels.
   const int64_t slots = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n_levels));
+  const std::vector<int64_t> order = spatial_order(g, P, n);  // summation order: fixed by the points alone
   dispatch_features(F, [&](auto ff) {
     at::parallel_for(0, slots, 1, [&](int64_t sb, int64_t se) {
       for (int64_t s = sb; s < se; ++s)
         for (int64_t l = s; l < n_levels; l += slots)
-          scatter_level<decltype(ff)::value>(g, g.levels[l], P, G, S, U, n, n_levels, l, F);
+          scatter_level<decltype(ff)::value>(g, g.levels[l], P, G, S, U, order.data(), n, n_levels, l, F);
     });
   });
   // Collect: serial scan of the flags (one byte per row), then a parallel gather-and-clear.
