@@ -243,20 +243,24 @@ def test_training_is_deterministic_on_cpu(tmp_path):
         assert torch.equal(wa[k], wb[k]), k
 
 
-def test_resume_after_interruption_gives_the_same_field(tmp_path):
-    labels = make_labels(3, 600)
-    store = make_store(tmp_path, labels)
-    cfg = tiny(max_steps=60, min_steps=60, eval_every=20, checkpoint_every=1000)
-
+def interrupt_then_resume(store, labels, out, cfg, at_step: int):
+    """Train until an interruption at `at_step` (checkpoint kept, no field yet), then resume to the end."""
     def boom(step, seconds, cache):
-        if step == 40:
+        if step == at_step:
             raise KeyboardInterrupt
 
-    out = tmp_path / "r.ovaf"
     with pytest.raises(KeyboardInterrupt):
         train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=boom)
     assert checkpoint_path(out).is_file() and not out.exists()
     train_field(store, labels, out, cfg, device="cpu", progress=False, resume=True)
+    return out
+
+
+def test_resume_after_interruption_gives_the_same_field(tmp_path):
+    labels = make_labels(3, 600)
+    store = make_store(tmp_path, labels)
+    cfg = tiny(max_steps=60, min_steps=60, eval_every=20, checkpoint_every=1000)
+    out = interrupt_then_resume(store, labels, tmp_path / "r.ovaf", cfg, at_step=40)
     ref = train_field(store, labels, tmp_path / "ref.ovaf", cfg, device="cpu", progress=False)
     from safetensors.torch import load_file
     wa, wb = load_file(str(out)), load_file(str(ref))
@@ -321,15 +325,7 @@ def test_weight_average_is_written_and_resumes_exactly(tmp_path):
     labels = make_labels(6, 600)
     store = make_store(tmp_path, labels)
     cfg = tiny(max_steps=40, min_steps=40, eval_every=20, checkpoint_every=1000, ema_decay=0.9)
-
-    def boom(step, seconds, cache):
-        if step == 20:
-            raise KeyboardInterrupt
-
-    out = tmp_path / "e.ovaf"
-    with pytest.raises(KeyboardInterrupt):
-        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=boom)
-    train_field(store, labels, out, cfg, device="cpu", progress=False, resume=True)
+    out = interrupt_then_resume(store, labels, tmp_path / "e.ovaf", cfg, at_step=20)
     ref = train_field(store, labels, tmp_path / "ref.ovaf", cfg, device="cpu", progress=False)
     plain = train_field(store, labels, tmp_path / "plain.ovaf", cfg.replace(ema_decay=0.0), device="cpu",
                         progress=False)
