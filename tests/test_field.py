@@ -243,14 +243,18 @@ def test_training_is_deterministic_on_cpu(tmp_path):
         assert torch.equal(wa[k], wb[k]), k
 
 
-def interrupt_then_resume(store, labels, out, cfg, at_step: int):
-    """Train until an interruption at `at_step` (checkpoint kept, no field yet), then resume to the end."""
+def interrupt_at(at_step: int):
+    """An eval callback that interrupts training (like Ctrl-C) at `at_step`."""
     def boom(step, seconds, cache):
         if step == at_step:
             raise KeyboardInterrupt
+    return boom
 
+
+def interrupt_then_resume(store, labels, out, cfg, at_step: int):
+    """Train until an interruption at `at_step` (checkpoint kept, no field yet), then resume to the end."""
     with pytest.raises(KeyboardInterrupt):
-        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=boom)
+        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=interrupt_at(at_step))
     assert checkpoint_path(out).is_file() and not out.exists()
     train_field(store, labels, out, cfg, device="cpu", progress=False, resume=True)
     return out
@@ -269,7 +273,7 @@ def test_resume_after_interruption_gives_the_same_field(tmp_path):
     assert read_field_meta(out)["steps"] == 60
     # A checkpoint from another config is refused.
     with pytest.raises(KeyboardInterrupt):
-        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=boom)
+        train_field(store, labels, out, cfg, device="cpu", progress=False, eval_callback=interrupt_at(40))
     with pytest.raises(InputError, match="another field config"):
         train_field(store, labels, out, tiny(max_steps=60, dim=8), device="cpu", progress=False, resume=True)
 
