@@ -49,6 +49,8 @@ def _build(verbose: bool = False) -> ModuleType:
             spec.loader.exec_module(mod)
             return mod
     out.mkdir(parents=True, exist_ok=True)
+    print(f"ovaf: compiling the field's CPU kernels once for this machine (about a minute) into {out}",
+          file=sys.stderr, flush=True)
     return cpp_extension.load(name=NAME, sources=[str(p) for p in SOURCES], build_directory=str(out),
                               extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=verbose)
 
