@@ -47,14 +47,18 @@ def ensure_sample_scene(kind: str = "kitchen", seed: int = 0, progress: bool = T
     return out
 
 
-def field_is_current(path: Path, store) -> bool:
-    """True when `path` and its feature cache exist and were trained on this scene (same cloud fingerprint)."""
+def field_is_current(path: Path, store, config=None) -> bool:
+    """True when `path` and its feature cache exist and were trained on this scene (same cloud fingerprint)
+    and, when `config` (a FieldConfig) is given, with exactly that config (a changed default retrains)."""
     from .field.features import FeatureCache, features_path_for
+    from .field.io import read_field_meta
 
     if not (path.is_file() and features_path_for(path).is_file()):
         return False
     try:
-        return FeatureCache.load(features_path_for(path)).meta.get("scene_fingerprint") == store.fingerprint
+        if FeatureCache.load(features_path_for(path)).meta.get("scene_fingerprint") != store.fingerprint:
+            return False
+        return config is None or read_field_meta(path).get("config") == config.to_dict()
     except OvafError:
         return False
 
@@ -62,17 +66,17 @@ def field_is_current(path: Path, store) -> bool:
 def ensure_field(scene_dir: Path, field_path: Path, preset: str = "default", variant: str | None = None,
                  labeler: str = "auto", noise: float | None = None, device: str = "auto", progress: bool = True,
                  force: bool = False) -> Path:
-    """Label the scene (cached) and train its field unless a field for this scene already exists."""
+    """Label the scene (cached) and train its field unless this scene's field with this config exists."""
     from .field.config import FieldConfig
     from .field.train import train_field
     from .perception.pipeline import ensure_labels
     from .scene.store import SceneStore
 
     store = SceneStore(scene_dir)
-    if not force and field_is_current(field_path, store):
+    config = FieldConfig.preset(preset, **({"variant": variant} if variant else {}))
+    if not force and field_is_current(field_path, store, config):
         return field_path
     labels = ensure_labels(store, labeler=labeler, noise=noise, progress=progress)
-    config = FieldConfig.preset(preset, **({"variant": variant} if variant else {}))
     _say(f"training the field of {store.name} ({preset}, {config.variant}) -> {field_path}", progress)
     return train_field(store, labels, field_path, config=config, device=device, progress=progress)
 

@@ -384,3 +384,14 @@ def test_cli_train_bad_config_is_one_line_exit_2(tmp_path, trained):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "nope" in proc.stderr and "c.json" in proc.stderr
+
+
+def test_field_is_current_checks_scene_and_config(trained, tmp_path):
+    from ovaf_app.pipeline import field_is_current
+
+    _, store, labels, out, _ = trained
+    assert field_is_current(out, store) and field_is_current(out, store, tiny())
+    assert not field_is_current(out, store, tiny(sample_power=0.0))  # a changed setting means: retrain
+    assert not field_is_current(tmp_path / "missing.ovaf", store)
+    other = make_store(tmp_path, make_labels(3, 300))
+    assert not field_is_current(out, other, tiny())

@@ -64,11 +64,12 @@ def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: st
     from ..field.config import FieldConfig
     from ..pipeline import field_is_current
 
-    if not field_is_current(path, store):
+    config = FieldConfig.preset(preset).replace(variant=variant)
+    if not field_is_current(path, store, config):
         from ..field.train import train_field
 
         _log(f"training {path.name}", progress)
-        train_field(store, labels, path, FieldConfig.preset(preset).replace(variant=variant), progress=progress)
+        train_field(store, labels, path, config, progress=progress)
     return path
 
 
