@@ -56,7 +56,7 @@ def field_is_current(path: Path, store, config=None) -> bool:
     if not (path.is_file() and features_path_for(path).is_file()):
         return False
     try:
-        if FeatureCache.load(features_path_for(path)).meta.get("scene_fingerprint") != store.fingerprint:
+        if FeatureCache.read_meta(features_path_for(path)).get("scene_fingerprint") != store.fingerprint:
             return False
         return config is None or read_field_meta(path).get("config") == config.to_dict()
     except OvafError:

@@ -390,6 +390,8 @@ def test_field_is_current_checks_scene_and_config(trained, tmp_path):
     from ovaf_app.pipeline import field_is_current
 
     _, store, labels, out, _ = trained
+    meta = FeatureCache.read_meta(features_path_for(out))  # header only
+    assert meta == FeatureCache.load(features_path_for(out)).meta and meta["scene_fingerprint"] == store.fingerprint
     assert field_is_current(out, store) and field_is_current(out, store, tiny())
     assert not field_is_current(out, store, tiny(sample_power=0.0))  # a changed setting means: retrain
     assert not field_is_current(tmp_path / "missing.ovaf", store)

@@ -92,7 +92,16 @@ class FeatureCache:
             save_file(tensors, str(tmp), metadata={"ovaf_meta": json.dumps(self.meta)})
 
     @staticmethod
+    def read_meta(path: str | Path) -> dict[str, Any]:
+        """The cache's metadata alone (no tensors are read): which scene, field and encoders it belongs to."""
+        return FeatureCache._read(path, tensors=False).meta
+
+    @staticmethod
     def load(path: str | Path) -> "FeatureCache":
+        return FeatureCache._read(path, tensors=True)
+
+    @staticmethod
+    def _read(path: str | Path, tensors: bool) -> "FeatureCache":
         from safetensors import safe_open
 
         p = Path(path)
@@ -101,6 +110,8 @@ class FeatureCache:
         try:
             with safe_open(str(p), framework="pt") as fh:
                 meta = json.loads(fh.metadata().get("ovaf_meta", "{}"))
+                if not tensors:
+                    return FeatureCache({}, meta)
                 heads = {}
                 for h in {k.split(".")[0] for k in fh.keys()}:
                     heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef").half())
