@@ -83,17 +83,18 @@ def info_nce_from_cosines(cos: torch.Tensor, inv: torch.Tensor, logit_scale: tor
     `info_nce_torch` is the tensor version (other devices, and the reference the tests compare with).
     """
     if (cos.device.type == "cpu" and cos.dtype == torch.float32 and cos.shape[0] > 0 and cos.shape[1] > 0
-            and 0 < float(logit_scale.detach()) <= 40.0  # the kernel's exp range (the init scale is 1/0.07 = 14.3)
             and (weights is None or not weights.requires_grad) and native.kernels() is not None):
-        return _NativeInfoNCE.apply(cos, inv, logit_scale, weights, symmetric)
+        scale = float(logit_scale.detach())
+        if 0 < scale <= 40.0:  # the kernel's exp range (the init scale is 1/0.07 = 14.3)
+            return _NativeInfoNCE.apply(cos, inv, logit_scale, scale, weights, symmetric)
     return info_nce_torch(cos, inv, logit_scale, weights, symmetric)
 
 
 class _NativeInfoNCE(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, cos, inv, logit_scale, weights, symmetric):
+    def forward(ctx, cos, inv, logit_scale, scale, weights, symmetric):
         w = weights.detach() if weights is not None else cos.new_empty(0)
-        loss, dcos, dscale = native.kernels().info_nce_forward(cos.detach(), inv, float(logit_scale.detach()), w, symmetric)
+        loss, dcos, dscale = native.kernels().info_nce_forward(cos.detach(), inv, scale, w, symmetric)
         ctx.save_for_backward(dcos, dscale)
         ctx.scale_shape = logit_scale.shape
         return loss
@@ -101,7 +102,7 @@ class _NativeInfoNCE(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         dcos, dscale = ctx.saved_tensors
-        return g * dcos, None, (g * dscale).reshape(ctx.scale_shape), None, None
+        return g * dcos, None, (g * dscale).reshape(ctx.scale_shape), None, None, None
 
 
 def info_nce_torch(cos: torch.Tensor, inv: torch.Tensor, logit_scale: torch.Tensor,

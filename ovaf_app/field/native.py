@@ -1,10 +1,11 @@
-"""The field's compiled CPU kernels (csrc/: hash grid, attention mixing): build once per machine, load, or fall back.
+"""The field's compiled CPU kernels (csrc/: hash grid, attention mixing, InfoNCE): build once, load, or fall back.
 
 `kernels()` returns the loaded extension module, or None when it cannot be used (no C++ compiler, a
-failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid.py, attention.py), which
-compute the same values and stay the references the tests compare the kernels against. The build goes through
-torch.utils.cpp_extension (ninja + the system C++ compiler, OpenMP) into ~/.cache/ovaf/native ($OVAF_NATIVE_DIR), keyed
-by the source's hash and the torch version, so it happens once (about a minute; `make setup` does it).
+failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid.py, attention.py,
+losses.py), which compute the same values and stay the references the tests compare the kernels against. The
+build goes through torch.utils.cpp_extension (ninja + the system C++ compiler, OpenMP) into
+~/.cache/ovaf/native ($OVAF_NATIVE_DIR), in a folder keyed by the sources, flags, torch and Python versions,
+so it happens once per machine (about a minute; `make setup` does it).
 """
 from __future__ import annotations
 
