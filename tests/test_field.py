@@ -15,7 +15,8 @@ from ovaf_app.errors import InputError
 from ovaf_app.field.config import VARIANTS, FieldConfig
 from ovaf_app.field.features import FeatureCache, features_path_for
 from ovaf_app.field.io import checkpoint_path, load_field, read_field_meta
-from ovaf_app.field.losses import head_losses, info_nce, info_nce_linear, reference_info_nce
+from ovaf_app.field.losses import (head_losses, info_nce, info_nce_linear, linear_head_cosines,
+                                   linear_head_cosines_torch, reference_info_nce)
 from ovaf_app.field.train import compute_features, merge_detections, train_field
 from ovaf_app.perception.labelset import LabelSet
 from ovaf_app.scene.model import PointCloud, Scene
@@ -103,6 +104,20 @@ def test_linear_head_fast_path_equals_materialised_head():
     b = info_nce(head(h), labels, table, scale)
     torch.testing.assert_close(a, b)
     torch.testing.assert_close(torch.autograd.grad(a, h)[0], torch.autograd.grad(b, h)[0])
+
+
+def test_head_cosines_function_matches_tensor_version_and_gradchecks():
+    g = torch.Generator().manual_seed(4)
+    h = torch.randn(25, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(12, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(12, generator=g, dtype=torch.float64, requires_grad=True)
+    e = torch.nn.functional.normalize(torch.randn(5, 12, generator=g, dtype=torch.float64), dim=1).requires_grad_()
+    assert torch.autograd.gradcheck(linear_head_cosines, (h, w, b, e))
+    a, r = linear_head_cosines(h, w, b, e), linear_head_cosines_torch(h, w, b, e)
+    torch.testing.assert_close(a, r)
+    up = torch.randn(a.shape, generator=g, dtype=torch.float64)
+    for ga, gr in zip(torch.autograd.grad(a, (h, w, b, e), up), torch.autograd.grad(r, (h, w, b, e), up)):
+        torch.testing.assert_close(ga, gr)
 
 
 def test_head_losses_give_the_info_nce_and_the_weighted_cosine_alignment():

@@ -172,7 +172,10 @@ def test_compiled_kernels_equal_the_tensor_path(kw):
     ga, = torch.autograd.grad((g(x) * wts).sum() + g(x[:50]).sum(), g.table)
     gb, = torch.autograd.grad((g.encode_torch(x) * wts).sum() + g.encode_torch(x[:50]).sum(), g.table)
     torch.testing.assert_close(ga.to_dense(), gb.to_dense(), rtol=1e-5, atol=1e-6)
-    assert not g.scratch()[0].any() and not g.scratch()[1].any()  # buffers are left clean for the next step
+    # One call's gradient lists each touched row once, ascending (what the fused lazy-Adam update needs).
+    gs, = torch.autograd.grad((g(x) * wts).sum(), g.table)
+    rows = gs._indices()[0]
+    assert bool((rows[1:] > rows[:-1]).all()) and len(rows) == len(gb.coalesce()._indices()[0].unique())
 
 
 def test_encoding_is_deterministic():

@@ -84,7 +84,6 @@ class HashGrid(nn.Module):
         self._level_args = ([int(r) for r in self.resolutions], [int(o) for o in offsets],
                             [bool(d) for d in dense], self.log2_table)
         self.use_native = True  # False forces the tensor path (tests, comparisons)
-        self._scratch: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def out_dim(self) -> int:
@@ -152,13 +151,6 @@ class HashGrid(nn.Module):
             return None
         return native.kernels()
 
-    def scratch(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Persistent (rows, F) gradient accumulator and (rows,) touched flags for the kernels' backward."""
-        if self._scratch is None or self._scratch[0].shape != self.table.shape:
-            self._scratch = (torch.zeros_like(self.table, memory_format=torch.contiguous_format),
-                             torch.zeros(self.table.shape[0], dtype=torch.uint8))
-        return self._scratch
-
     def encode_torch(self, xyz: torch.Tensor, n_levels: int | None = None, table_grad: bool = True) -> torch.Tensor:
         """The tensor implementation of `forward` (any device, position gradients)."""
         n_levels = self.levels if n_levels is None else int(n_levels)
@@ -183,9 +175,8 @@ class _NativeEncode(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):
         (xyz,) = ctx.saved_tensors
         grid = ctx.grid
-        scratch, touched = grid.scratch()
-        rows, vals = native.kernels().encode_backward(xyz, grad_out, scratch, touched, grid.lo, grid.hi,
-                                                      *grid._level_args, ctx.n_levels)
+        rows, vals = native.kernels().encode_backward(xyz, grad_out, grid.lo, grid.hi, *grid._level_args,
+                                                      ctx.n_levels, grid.features)
         g = torch.sparse_coo_tensor(rows[None], vals, grid.table.shape, is_coalesced=True, check_invariants=False)
         return None, g, None, None
 

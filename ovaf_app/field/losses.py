@@ -34,11 +34,49 @@ def linear_head_cosines(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tenso
     """cos(W h_i + b, e_c) for unit rows e (U, D) without forming the (n, D) head output.
 
     <P_i, e_c> = h_i . (W^T e_c) + b . e_c and |P_i|^2 = h_i^T (W^T W) h_i + 2 (W^T b) . h_i + |b|^2: with a
-    hidden width H << D this costs O(n H (H + U)) instead of O(n H D) (exact, up to rounding).
+    hidden width H << D this costs O(n H (H + U)) instead of O(n H D) (exact, up to rounding). The (n, H)
+    work runs in `_HeadCosines` (one matmul forward, a hand-written backward that reuses h W^T W); the small
+    (H, U), (H, H) factors stay in autograd. `linear_head_cosines_torch` is the plain tensor version.
     """
+    a, c = weight.T @ e.T, e @ bias                                        # (H, U), (U,)
+    return _HeadCosines.apply(h, a, c, weight.T @ weight, weight.T @ bias, bias @ bias)
+
+
+def linear_head_cosines_torch(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                              e: torch.Tensor) -> torch.Tensor:
+    """`linear_head_cosines` written with tensor ops only (the reference the tests compare with)."""
     dots = h @ (weight.T @ e.T) + (bias @ e.T)[None, :]                      # (n, U)
     sq = ((h @ (weight.T @ weight)) * h).sum(1) + 2.0 * (h @ (weight.T @ bias)) + bias @ bias
     return dots * sq.clamp_min(1e-12).rsqrt()[:, None]
+
+
+class _HeadCosines(torch.autograd.Function):
+    """cos_ic = (h_i . a_c + c_c) / sqrt(h_i Q h_i + 2 q . h_i + beta) for h (n, H), a (H, U), Q (H, H) symmetric.
+
+    The backward needs h Q (saved from the forward's single matmul) for d/dh, so one (n, H) x (H, H) product
+    of autograd's version disappears, with most of its elementwise passes.
+    """
+
+    @staticmethod
+    def forward(ctx, h, a, c, gram, q, beta):
+        u, hd = a.shape[1], h.shape[1]
+        m = h @ torch.cat([a, gram, q[:, None]], 1)                          # (n, U + H + 1)
+        dots = m[:, :u] + c
+        hq = m[:, u:u + hd]
+        sq = (hq * h).sum(1) + 2.0 * m[:, u + hd] + beta
+        r = sq.clamp_min(1e-12).rsqrt()
+        ctx.save_for_backward(h, a, q, dots, hq, r, sq > 1e-12)
+        return dots * r[:, None]
+
+    @staticmethod
+    def backward(ctx, g):
+        h, a, q, dots, hq, r, live = ctx.saved_tensors
+        gd = g * r[:, None]                                                  # d/d dots
+        dsq = (gd * dots).sum(1) * (-0.5 * r * r) * live                     # d/d sq
+        dh = torch.addmm((hq + q) * (2.0 * dsq)[:, None], gd, a.T)
+        da = h.T @ gd
+        dgram = h.T @ (h * dsq[:, None])
+        return dh, da, gd.sum(0), dgram, 2.0 * (h.T @ dsq), dsq.sum()
 
 
 def info_nce_linear(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor, table: torch.Tensor,

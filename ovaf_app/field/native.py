@@ -5,7 +5,8 @@ failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid
 losses.py), which compute the same values and stay the references the tests compare the kernels against. The
 build goes through torch.utils.cpp_extension (ninja + the system C++ compiler, OpenMP) into
 ~/.cache/ovaf/native ($OVAF_NATIVE_DIR), in a folder keyed by the sources, flags, torch and Python versions,
-so it happens once per machine (about a minute; `make setup` does it).
+and the CPU (the build is tuned with -march=native), so it happens once per machine (about a minute; `make
+setup` does it).
 """
 from __future__ import annotations
 
@@ -19,6 +20,9 @@ from types import ModuleType
 SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp", "losses.cpp")]
 NAME = "ovaf_kernels"
 CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
+# Built on the machine that runs them, so tuned for its CPU (AVX2/AVX-512 loops); the portable flags are the
+# fallback when the compiler rejects -march=native.
+NATIVE_ARCH = ["-march=native"]
 _STATE: dict[str, object] = {}
 
 
@@ -26,20 +30,46 @@ def enabled() -> bool:
     return os.environ.get("OVAF_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
 
 
-def build_dir() -> Path:
+def cpu_signature() -> bytes:
+    """What -march=native depends on (a home folder shared between different machines gets one build each)."""
+    import platform
+
+    sig = platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            if line.startswith(("model name", "flags", "Features", "CPU part")):
+                sig += line
+                if line.startswith(("flags", "Features")):
+                    break
+    except OSError:
+        pass
+    return sig.encode()
+
+
+def build_dir(flags: list[str] | None = None) -> Path:
     import torch
 
     root = os.environ.get("OVAF_NATIVE_DIR")  # not $OVAF_CACHE: benches point that at fresh temp folders
     base = Path(root) if root else Path.home() / ".cache" / "ovaf" / "native"
     src = b"".join(p.read_bytes() for p in SOURCES)
-    key = hashlib.sha256(src + " ".join(CFLAGS).encode() + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    flags = CFLAGS + NATIVE_ARCH if flags is None else flags
+    key = hashlib.sha256(src + " ".join(flags).encode() + torch.__version__.encode() + sys.version.encode()
+                         + cpu_signature()).hexdigest()[:12]
     return base / f"kernels-{key}"
 
 
 def _build(verbose: bool = False) -> ModuleType:
+    """Load (or compile) the tuned build; if the compiler rejects it, the portable one."""
+    try:
+        return _build_with(CFLAGS + NATIVE_ARCH, verbose)
+    except Exception:  # noqa: BLE001 - e.g. a compiler without -march=native: retry portable
+        return _build_with(CFLAGS, verbose)
+
+
+def _build_with(flags: list[str], verbose: bool) -> ModuleType:
     from torch.utils import cpp_extension
 
-    out = build_dir()
+    out = _STATE["dir"] = build_dir(flags)
     built = out / f"{NAME}.so"
     if built.is_file():  # the folder is keyed by source + torch: import directly, skipping ninja (~1.5 s)
         import importlib.util
@@ -53,7 +83,7 @@ def _build(verbose: bool = False) -> ModuleType:
     print(f"ovaf: compiling the field's CPU kernels once for this machine (about a minute) into {out}",
           file=sys.stderr, flush=True)
     return cpp_extension.load(name=NAME, sources=[str(p) for p in SOURCES], build_directory=str(out),
-                              extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=verbose)
+                              extra_cflags=flags, extra_ldflags=["-fopenmp"], verbose=verbose)
 
 
 def kernels(verbose: bool = False) -> ModuleType | None:
@@ -77,7 +107,7 @@ def main() -> int:
     if mod is None:
         print("ovaf: compiled field kernels unavailable; the pure-torch path will be used")
         return 1
-    print(f"ovaf: field kernels ready in {build_dir()}")
+    print(f"ovaf: field kernels ready in {_STATE.get('dir', build_dir())}")
     return 0
 
 

@@ -121,8 +121,10 @@ def build_model(cfg: FieldConfig, labels: LabelSet, bounds, device: str,
 def make_optimisers(model: AffordanceField, cfg: FieldConfig) -> list[torch.optim.Optimizer]:
     """SparseRowAdam (touched rows only) for the hash tables, Adam for everything else."""
     rest = [p for n, p in model.named_parameters() if n != "grid.table"]
+    # fused: one kernel for all ~40 small tensors (the foreach path spends ~1 ms a step on per-tensor dispatch)
+    fused = all(p.device.type in ("cpu", "cuda") for p in rest)
     return [SparseRowAdam([model.grid.table], lr=cfg.lr_grid),
-            torch.optim.Adam(rest, lr=cfg.lr, weight_decay=cfg.weight_decay)]
+            torch.optim.Adam(rest, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)]
 
 
 def train_step(model: AffordanceField, data: TrainData, idx: torch.Tensor, cfg: FieldConfig,

@@ -5,13 +5,13 @@
 // per level a corner lattice of resolution R, dense rows x + y(R+1) + z(R+1)^2 where they fit, else the
 // hash (x*1 ^ y*2654435761 ^ z*805459861) & (2^T - 1); corner c = 4bz + 2by + bx; weights (wz*wy)*wx.
 // Fusing corner maths, gather and weighted sum per point avoids the (N, L, 8, F) temporaries of the
-// tensor version, and the backward scatters straight into a persistent scratch table: levels own disjoint
-// row ranges, so threads split by level and never race (deterministic, no atomics).
+// tensor version; the backward sorts each level's corner entries by row and sums them (level_gradient):
+// levels own disjoint row ranges, so threads split by level and never race (deterministic, no atomics).
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <cstring>
+#include <mutex>
 #include <type_traits>
 #include <cmath>
 #include <cstdint>
@@ -116,52 +116,83 @@ void forward_range(const Grid& g, const float* __restrict__ P, const float* __re
   }
 }
 
-template <int64_t FF>
-void scatter_level(const Grid& g, const Level& lv, const float* __restrict__ P, const float* __restrict__ G,
-                   float* __restrict__ S, uint8_t* __restrict__ U, const int64_t* __restrict__ order, int64_t n,
-                   int64_t n_levels, int64_t l, int64_t Fr) {
-  const int64_t F = FF > 0 ? FF : Fr;
+// Prefetch distance (rows) of the lazy-Adam loop: ascending rows, but with gaps the hardware prefetcher
+// does not follow.
+constexpr int64_t kPrefetchAhead = 8;
+
+// One level's table gradient, summed per touched row: the level's 8n (row, corner) entries are radix-sorted
+// by row (stable, 9-bit passes; rows are < 2^18 within a level), then each run of one row is summed in
+// entry order (point order, corner order) - a fixed order, so the sums are deterministic. Compared with a
+// scatter into a table-sized scratch buffer this touches no memory beyond the batch's own, and yields the
+// rows already ascending. `sort_level` fills the work buffers and counts the rows; `sum_level` writes them.
+struct LevelWork {
+  std::vector<uint32_t> key, ent, key2, ent2;
+  std::vector<float> ws;
+  int64_t rows = 0;
+};
+
+void sort_level(const Grid& g, const Level& lv, const float* __restrict__ P, int64_t n, LevelWork& wk) {
+  const int64_t m = n * 8;
+  for (auto* v : {&wk.key, &wk.ent, &wk.key2, &wk.ent2}) v->resize(m);  // capacity persists between calls
+  wk.ws.resize(m);
+  uint32_t* key = wk.key.data();
+  uint32_t* ent = wk.ent.data();
   int64_t row[8];
-  float w[8], u[3];
-  for (int64_t o = 0; o < n; ++o) {
-    const int64_t i = order[o];
-    normalise(g, P + 3 * i, u);
-    corners(g, lv, u, row, w);
-    float gi[FF > 0 ? FF : 64];
-    for (int64_t k = 0; k < F; ++k) gi[k] = G[(i * n_levels + l) * F + k];
-    for (int c = 0; c < 8; ++c) {
-      float* __restrict__ s = S + row[c] * F;
-      for (int64_t k = 0; k < F; ++k) s[k] += w[c] * gi[k];
-    }
-    for (int c = 0; c < 8; ++c) U[row[c]] = 1;  // after the float writes: byte stores alias everything
-  }
-}
-
-// Spread the low 10 bits of v to every third bit (Morton interleave helper).
-inline uint64_t spread3(uint64_t v) {
-  v &= 0x3ff;
-  v = (v | (v << 16)) & 0x30000ff;
-  v = (v | (v << 8)) & 0x300f00f;
-  v = (v | (v << 4)) & 0x30c30c3;
-  v = (v | (v << 2)) & 0x9249249;
-  return v;
-}
-
-// Point indices in Morton order of their cell on a 1024^3 grid: neighbours in space become neighbours in
-// the scatter loop, so they hit the same corner rows while those are still in cache (~30 % faster scatter).
-std::vector<int64_t> spatial_order(const Grid& g, const float* P, int64_t n) {
-  std::vector<std::pair<uint64_t, int64_t>> keyed(n);
   float u[3];
+  uint32_t max_key = 0;
   for (int64_t i = 0; i < n; ++i) {
     normalise(g, P + 3 * i, u);
-    uint64_t c[3];
-    for (int a = 0; a < 3; ++a) c[a] = static_cast<uint64_t>(std::min(u[a] * 1024.0f, 1023.0f));
-    keyed[i] = {spread3(c[0]) | (spread3(c[1]) << 1) | (spread3(c[2]) << 2), i};
+    corners(g, lv, u, row, wk.ws.data() + i * 8);
+    for (int c = 0; c < 8; ++c) {
+      const uint32_t k = static_cast<uint32_t>(row[c] - lv.offset);
+      key[i * 8 + c] = k;
+      ent[i * 8 + c] = static_cast<uint32_t>(i * 8 + c);
+      max_key = std::max(max_key, k);
+    }
   }
-  std::sort(keyed.begin(), keyed.end());
-  std::vector<int64_t> order(n);
-  for (int64_t i = 0; i < n; ++i) order[i] = keyed[i].second;
-  return order;
+  for (int shift = 0; (max_key >> shift) != 0; shift += 9) {
+    int64_t count[513] = {0};
+    for (int64_t j = 0; j < m; ++j) ++count[((key[j] >> shift) & 511u) + 1];
+    for (int b = 0; b < 512; ++b) count[b + 1] += count[b];
+    uint32_t* key2 = wk.key2.data();
+    uint32_t* ent2 = wk.ent2.data();
+    for (int64_t j = 0; j < m; ++j) {
+      const int64_t d = count[(key[j] >> shift) & 511u]++;
+      key2[d] = key[j];
+      ent2[d] = ent[j];
+    }
+    wk.key.swap(wk.key2);
+    wk.ent.swap(wk.ent2);
+    key = wk.key.data();
+    ent = wk.ent.data();
+  }
+  int64_t runs = m > 0 ? 1 : 0;
+  for (int64_t j = 1; j < m; ++j) runs += key[j] != key[j - 1];
+  wk.rows = runs;
+}
+
+template <int64_t FF>
+void sum_level(const Level& lv, const float* __restrict__ G, int64_t n, int64_t n_levels, int64_t l, int64_t Fr,
+               const LevelWork& wk, int64_t* __restrict__ rows_out, float* __restrict__ vals_out) {
+  const int64_t F = FF > 0 ? FF : Fr;
+  const int64_t m = n * 8;
+  const uint32_t* key = wk.key.data();
+  const uint32_t* ent = wk.ent.data();
+  const float* ws = wk.ws.data();
+  int64_t r = 0;
+  for (int64_t j = 0; j < m; ++r) {
+    const uint32_t k = key[j];
+    float acc[FF > 0 ? FF : 64];
+    for (int64_t q = 0; q < F; ++q) acc[q] = 0.0f;
+    for (; j < m && key[j] == k; ++j) {
+      const uint32_t e = ent[j];
+      const float w = ws[e];
+      const float* __restrict__ gi = G + ((e >> 3) * n_levels + l) * F;
+      for (int64_t q = 0; q < F; ++q) acc[q] += w * gi[q];
+    }
+    rows_out[r] = static_cast<int64_t>(k) + lv.offset;
+    for (int64_t q = 0; q < F; ++q) vals_out[r * F + q] = acc[q];
+  }
 }
 
 template <typename Fn>
@@ -198,66 +229,45 @@ torch::Tensor encode_forward(torch::Tensor xyz, torch::Tensor table, torch::Tens
   return out;
 }
 
-// d(loss)/d(table) of encode_forward, accumulated into `scratch` (rows, F) with `touched` (rows,) uint8
-// marking the rows written; then the touched rows (ascending) and their summed gradients are returned and
-// both buffers are reset to zero (they stay allocated between steps).
-std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad_out, torch::Tensor scratch,
-                                           torch::Tensor touched, torch::Tensor lo, torch::Tensor hi,
-                                           std::vector<int64_t> res, std::vector<int64_t> offsets,
-                                           std::vector<bool> dense, int64_t log2_table, int64_t n_levels) {
-  check_inputs(xyz, scratch);
-  TORCH_CHECK(scratch.is_contiguous() && touched.is_contiguous() && touched.scalar_type() == torch::kUInt8,
-              "scratch buffers must be contiguous (touched: uint8)");
+// d(loss)/d(table) of encode_forward as (touched rows ascending, their summed gradients (m, F)).
+std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad_out, torch::Tensor lo,
+                                           torch::Tensor hi, std::vector<int64_t> res, std::vector<int64_t> offsets,
+                                           std::vector<bool> dense, int64_t log2_table, int64_t n_levels,
+                                           int64_t features) {
+  TORCH_CHECK(xyz.device().is_cpu() && xyz.scalar_type() == torch::kFloat32 && xyz.dim() == 2 && xyz.size(1) == 3,
+              "xyz must be CPU float32 (N, 3)");
+  TORCH_CHECK(n_levels >= 1 && n_levels <= static_cast<int64_t>(res.size()), "bad level count");
+  TORCH_CHECK(xyz.size(0) < (int64_t(1) << 28), "hash grid backward: at most 2^28 points per call");
   xyz = xyz.contiguous();
   grad_out = grad_out.to(torch::kFloat32).contiguous();
   Grid g = make_grid(lo, hi, res, offsets, dense, log2_table);
-  const int64_t n = xyz.size(0), F = scratch.size(1);
+  const int64_t n = xyz.size(0), F = features;
   TORCH_CHECK(grad_out.size(0) == n && grad_out.size(1) == n_levels * F, "grad_out shape mismatch");
   const float* P = xyz.data_ptr<float>();
   const float* G = grad_out.data_ptr<float>();
-  float* S = scratch.data_ptr<float>();
-  uint8_t* U = touched.data_ptr<uint8_t>();
-  // Thread slot s takes levels s, s + T, ...: interleaving mixes cheap dense and cache-missing hashed levels.
-  const int64_t slots = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n_levels));
-  const std::vector<int64_t> order = spatial_order(g, P, n);  // summation order: fixed by the points alone
+  // Work buffers persist between calls (no page faults for fresh memory each step); the lock keeps two
+  // concurrent callers from sharing them.
+  static std::mutex mu;
+  static std::vector<LevelWork> pool;
+  std::lock_guard<std::mutex> lock(mu);
+  if (static_cast<int64_t>(pool.size()) < n_levels) pool.resize(n_levels);
+  at::parallel_for(0, n_levels, 1, [&](int64_t b, int64_t e) {
+    for (int64_t l = b; l < e; ++l) sort_level(g, g.levels[l], P, n, pool[l]);
+  });
+  // Levels own ascending, disjoint row ranges: their results concatenate into one ascending list.
+  std::vector<int64_t> start(n_levels + 1, 0);
+  for (int64_t l = 0; l < n_levels; ++l) start[l + 1] = start[l] + pool[l].rows;
+  auto rows_t = torch::empty({start[n_levels]}, torch::dtype(torch::kInt64));
+  auto vals_t = torch::empty({start[n_levels], F}, xyz.options());
+  int64_t* R = rows_t.data_ptr<int64_t>();
+  float* V = vals_t.data_ptr<float>();
   dispatch_features(F, [&](auto ff) {
-    at::parallel_for(0, slots, 1, [&](int64_t sb, int64_t se) {
-      for (int64_t s = sb; s < se; ++s)
-        for (int64_t l = s; l < n_levels; l += slots)
-          scatter_level<decltype(ff)::value>(g, g.levels[l], P, G, S, U, order.data(), n, n_levels, l, F);
+    at::parallel_for(0, n_levels, 1, [&](int64_t b, int64_t e) {
+      for (int64_t l = b; l < e; ++l)
+        sum_level<decltype(ff)::value>(g.levels[l], G, n, n_levels, l, F, pool[l], R + start[l], V + start[l] * F);
     });
   });
-  // Collect: serial scan of the flags (one byte per row), then a parallel gather-and-clear.
-  const int64_t rows_total = scratch.size(0);
-  std::vector<int64_t> rows;
-  rows.reserve(static_cast<size_t>(std::min<int64_t>(rows_total, n * n_levels * 8)));
-  int64_t r = 0;
-  for (; r + 8 <= rows_total; r += 8) {
-    uint64_t word;
-    std::memcpy(&word, U + r, 8);
-    if (word == 0) continue;
-    for (int64_t q = r; q < r + 8; ++q)
-      if (U[q]) rows.push_back(q);
-  }
-  for (; r < rows_total; ++r)
-    if (U[r]) rows.push_back(r);
-  const int64_t m = static_cast<int64_t>(rows.size());
-  auto rows_t = torch::empty({m}, torch::dtype(torch::kInt64));
-  auto vals = torch::empty({m, F}, scratch.options());
-  int64_t* R = rows_t.data_ptr<int64_t>();
-  float* V = vals.data_ptr<float>();
-  at::parallel_for(0, m, 4096, [&](int64_t b, int64_t e) {
-    for (int64_t j = b; j < e; ++j) {
-      int64_t r = rows[j];
-      R[j] = r;
-      for (int64_t k = 0; k < F; ++k) {
-        V[j * F + k] = S[r * F + k];
-        S[r * F + k] = 0.0f;
-      }
-      U[r] = 0;
-    }
-  });
-  return {rows_t, vals};
+  return {rows_t, vals_t};
 }
 
 // Lazy Adam on the rows `rows` (unique) of param/exp_avg/exp_avg_sq with their gradients `grad` (m, F):
@@ -282,6 +292,12 @@ void sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_
   at::parallel_for(0, m, 4096, [&](int64_t b, int64_t e) {
     for (int64_t j = b; j < e; ++j) {
       const int64_t base = R[j] * F;
+      if (j + kPrefetchAhead < e) {  // ascending rows, but with gaps the hardware prefetcher does not follow
+        const int64_t ahead = R[j + kPrefetchAhead] * F;
+        __builtin_prefetch(Pp + ahead, 1);
+        __builtin_prefetch(M + ahead, 1);
+        __builtin_prefetch(Vv + ahead, 1);
+      }
       for (int64_t k = 0; k < F; ++k) {
         const float gk = Gr[j * F + k];
         float mk = M[base + k] * b1 + c1 * gk;
