@@ -45,8 +45,10 @@ def train_throughput(cfg: FieldConfig, repeats: int = 7, threads: int | None = N
     The CPU-second figure is robust to other processes competing for the cores (with one thread it is
     what the wall figure would be on an idle core).
     """
+    from ..runtime import keep_freed_memory
     from .train import TrainData, build_model, make_optimisers, scene_bounds, train_step
 
+    keep_freed_memory()  # as train_field does
     old = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
@@ -137,7 +139,7 @@ def _load() -> float:
 
 def run(quick: bool = False) -> dict:
     cfg = FieldConfig.preset("default")
-    reps = 3 if quick else 9
+    reps = 3 if quick else 15  # steps are ~40 ms: a longer median costs nothing and steadies the figure
     wall, _ = train_throughput(cfg, repeats=reps)
     wall1, cpu1 = train_throughput(cfg, repeats=reps, threads=1)
     from . import native

@@ -27,6 +27,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError
+from ..runtime import keep_freed_memory
 from ..perception.labelset import LabelSet
 from .config import FieldConfig
 from .features import FeatureCache, HeadFeatures, features_path_for
@@ -255,6 +256,8 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     if len(labels) == 0:
         raise InputError(out, "cannot train a field: the labelset has no points")
     dev = resolve_device(device)
+    if dev == "cpu":
+        keep_freed_memory()
     bounds = scene_bounds(store, labels, cfg.radius)
     meta = field_meta(store, labels, cfg, bounds)
     data = TrainData.build(labels, cfg, dev)
