@@ -1,15 +1,24 @@
-"""Process-level tuning for CPU training: keep freed tensor memory in the heap between steps.
+"""Process-level tuning for training loops: allocator thresholds and a frozen garbage collector.
 
 A training step allocates and frees the same few dozen MB of activations every time. glibc returns large
 freed blocks to the OS (mmap'd blocks, and a trimmed heap top), so the next step page-faults all of it in
 again: hundreds of faults a step, ~1.5 ms of a ~37 ms step on a 2-core VM. Raising the mmap and trim
 thresholds keeps that memory mapped; at most `trim_mb` of free heap is kept beyond what was used.
+
+Python's cyclic garbage collector runs every few hundred allocations of tracked objects, and a full
+collection walks every object in the process (~300k after importing torch, open3d and the app): autograd's
+per-step objects trigger such walks, ~1-3 ms a step on average. `frozen_gc()` moves the objects that exist
+before the loop out of the collector's view for its duration (they are the long-lived ones: modules,
+tensors, the model) and puts them back after.
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import gc
 import sys
+from typing import Iterator
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc malloc.h
 _DONE: dict[str, bool] = {}
@@ -31,3 +40,14 @@ def keep_freed_memory(mmap_mb: int = 64, trim_mb: int = 256) -> bool:
             ok = False
     _DONE["ok"] = ok
     return ok
+
+
+@contextlib.contextmanager
+def frozen_gc() -> Iterator[None]:
+    """Objects alive at entry are left out of garbage collections inside the block (not nestable)."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

@@ -95,3 +95,30 @@ def test_cli_threads_option_sets_torch_threads_and_rejects_zero(tmp_path):
     assert proc.stdout.split() == ["2", "1"], proc.stderr
     bad = subprocess.run([sys.executable, str(ROOT / "app.py"), "--threads", "0", "bench"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--threads" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_frozen_gc_hides_existing_objects_and_restores_them():
+    import gc
+
+    from ovaf_app.runtime import frozen_gc
+
+    assert gc.get_freeze_count() == 0
+    with frozen_gc():
+        assert gc.get_freeze_count() > 1000  # the imported modules' objects
+        cycle: list = []
+        cycle.append(cycle)  # garbage made inside the block is still collected
+        del cycle
+        assert gc.collect() >= 1
+    assert gc.get_freeze_count() == 0
+
+
+def test_allocator_tuning_applies_once_on_glibc():
+    import platform
+    import sys
+
+    from ovaf_app.runtime import keep_freed_memory
+
+    ok = keep_freed_memory()
+    assert ok is keep_freed_memory()  # idempotent
+    if sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc":
+        assert ok

@@ -45,7 +45,7 @@ def train_throughput(cfg: FieldConfig, repeats: int = 7, threads: int | None = N
     The CPU-second figure is robust to other processes competing for the cores (with one thread it is
     what the wall figure would be on an idle core).
     """
-    from ..runtime import keep_freed_memory
+    from ..runtime import frozen_gc, keep_freed_memory
     from .train import TrainData, build_model, make_optimisers, scene_bounds, train_step
 
     keep_freed_memory()  # as train_field does
@@ -58,13 +58,14 @@ def train_throughput(cfg: FieldConfig, repeats: int = 7, threads: int | None = N
         data, opts = TrainData.build(labels, cfg, "cpu"), make_optimisers(model, cfg)
         g = torch.Generator().manual_seed(0)
         times, cpu = [], []
-        for i in range(repeats + 2):
-            idx = torch.randint(len(labels), (cfg.batch,), generator=g)
-            t, c = time.perf_counter(), time.process_time()
-            train_step(model, data, idx, cfg, opts)
-            if i >= 2:
-                times.append(time.perf_counter() - t)
-                cpu.append(time.process_time() - c)
+        with frozen_gc():  # as train_field's loop
+            for i in range(repeats + 2):
+                idx = torch.randint(len(labels), (cfg.batch,), generator=g)
+                t, c = time.perf_counter(), time.process_time()
+                train_step(model, data, idx, cfg, opts)
+                if i >= 2:
+                    times.append(time.perf_counter() - t)
+                    cpu.append(time.process_time() - c)
         return cfg.batch / statistics.median(times), cfg.batch / statistics.median(cpu)
     finally:
         torch.set_num_threads(old)

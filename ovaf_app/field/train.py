@@ -27,7 +27,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError
-from ..runtime import keep_freed_memory
+from ..runtime import frozen_gc, keep_freed_memory
 from ..perception.labelset import LabelSet
 from .config import FieldConfig
 from .features import FeatureCache, HeadFeatures, features_path_for
@@ -285,36 +285,37 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
         bar = tqdm(total=cfg.max_steps, initial=st["step"], desc="train field", unit="step", dynamic_ncols=True)
     model.train()
     try:
-        t0 = time.perf_counter() - st["seconds"]
-        while not st["done"] and st["step"] < cfg.max_steps:
-            idx = draw_batch(n, cfg.batch, probs, gen).to(dev)
-            terms = train_step(model, data, idx, cfg, optimisers)
-            if not math.isfinite(terms["loss"]):
-                raise FloatingPointError(f"training diverged at step {st['step']} (loss {terms['loss']})")
-            if ema is not None:
-                ema.update(model)
-            st["step"] += 1
-            st["window"].append(terms["loss"])
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{terms['loss']:.3f}", La=f"{terms['La']:.3f}", Lv=f"{terms['Lv']:.3f}")
-            if len(st["window"]) >= cfg.check_every:
-                mean = float(np.mean(st["window"]))
-                st["window"] = []
-                if mean < st["best"] * (1.0 - cfg.plateau_tol):  # losses are >= 0
-                    st["best"], st["bad"] = mean, 0
-                else:
-                    st["bad"] += 1
-                    st["done"] = st["bad"] >= cfg.patience and st["step"] >= cfg.min_steps
-            st["seconds"] = time.perf_counter() - t0
-            if eval_callback is not None and st["step"] % cfg.eval_every == 0:
-                t_cb = time.perf_counter()
-                with (ema.applied(model) if ema is not None else contextlib.nullcontext()):
-                    eval_callback(st["step"], st["seconds"], compute_features(model, cloud_xyz, meta, cfg))
-                model.train()
-                t0 += time.perf_counter() - t_cb  # callback time is not training time
-            if st["step"] % cfg.checkpoint_every == 0:
-                checkpoint()
+        with frozen_gc():  # the long-lived objects stay out of the per-step garbage collections (runtime.py)
+            t0 = time.perf_counter() - st["seconds"]
+            while not st["done"] and st["step"] < cfg.max_steps:
+                idx = draw_batch(n, cfg.batch, probs, gen).to(dev)
+                terms = train_step(model, data, idx, cfg, optimisers)
+                if not math.isfinite(terms["loss"]):
+                    raise FloatingPointError(f"training diverged at step {st['step']} (loss {terms['loss']})")
+                if ema is not None:
+                    ema.update(model)
+                st["step"] += 1
+                st["window"].append(terms["loss"])
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{terms['loss']:.3f}", La=f"{terms['La']:.3f}", Lv=f"{terms['Lv']:.3f}")
+                if len(st["window"]) >= cfg.check_every:
+                    mean = float(np.mean(st["window"]))
+                    st["window"] = []
+                    if mean < st["best"] * (1.0 - cfg.plateau_tol):  # losses are >= 0
+                        st["best"], st["bad"] = mean, 0
+                    else:
+                        st["bad"] += 1
+                        st["done"] = st["bad"] >= cfg.patience and st["step"] >= cfg.min_steps
+                st["seconds"] = time.perf_counter() - t0
+                if eval_callback is not None and st["step"] % cfg.eval_every == 0:
+                    t_cb = time.perf_counter()
+                    with (ema.applied(model) if ema is not None else contextlib.nullcontext()):
+                        eval_callback(st["step"], st["seconds"], compute_features(model, cloud_xyz, meta, cfg))
+                    model.train()
+                    t0 += time.perf_counter() - t_cb  # callback time is not training time
+                if st["step"] % cfg.checkpoint_every == 0:
+                    checkpoint()
     except FloatingPointError:
         raise  # a diverged model is not worth resuming
     except BaseException:
