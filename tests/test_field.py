@@ -412,3 +412,14 @@ def test_field_is_current_checks_scene_and_config(trained, tmp_path):
     assert not field_is_current(tmp_path / "missing.ovaf", store)
     other = make_store(tmp_path, make_labels(3, 300))
     assert not field_is_current(out, other, tiny())
+
+
+def test_label_columns_equal_torch_unique():
+    from ovaf_app.field.losses import label_columns
+
+    g = torch.Generator().manual_seed(5)
+    for n, k in ((50, 7), (1, 3), (200, 300)):
+        labels = torch.randint(0, k, (n,), generator=g)
+        u, inv = label_columns(labels, k)
+        ru, rinv = torch.unique(labels, return_inverse=True)
+        assert torch.equal(u, ru) and torch.equal(inv, rinv)

@@ -247,13 +247,14 @@ class SparseRowAdam(torch.optim.Optimizer):
                 st["step"] += 1
                 t = float(st["step"])
                 g = p.grad
-                unique = g.is_sparse and _unique_rows(g)
-                k = native.kernels() if unique and p.device.type == "cpu" else None
+                k = native.kernels() if g.is_sparse and p.device.type == "cpu" else None
                 if k is not None and p.dtype == torch.float32 and p.is_contiguous():
-                    k.sparse_adam_(p, st["exp_avg"], st["exp_avg_sq"], g._indices()[0], g._values(), lr, b1, b2, eps,
-                                   1 - b1 ** t, 1 - b2 ** t)
-                    continue
-                if unique:
+                    # The kernel checks the rows are unique (ascending; the hash-grid kernels' gradients are)
+                    # and otherwise leaves everything to the general path below.
+                    if k.sparse_adam_(p, st["exp_avg"], st["exp_avg_sq"], g._indices()[0], g._values(), lr, b1,
+                                      b2, eps, 1 - b1 ** t, 1 - b2 ** t):
+                        continue
+                if g.is_sparse and _unique_rows(g):
                     rows, gr = g._indices()[0], g._values()
                 elif g.is_sparse:
                     scratch = st.get("scratch")

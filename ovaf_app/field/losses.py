@@ -16,6 +16,13 @@ import torch.nn.functional as F
 from . import native
 
 
+def label_columns(labels: torch.Tensor, num_labels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(labels present, ascending; each point's index into them) = torch.unique(labels, return_inverse=True)
+    for ids in [0, num_labels), by counting instead of sorting the batch."""
+    present = torch.bincount(labels, minlength=num_labels) > 0
+    return present.nonzero().squeeze(1), (present.cumsum(0) - 1).index_select(0, labels)
+
+
 def info_nce(pred: torch.Tensor, labels: torch.Tensor, table: torch.Tensor, logit_scale: torch.Tensor,
              weights: torch.Tensor | None = None, symmetric: bool = True) -> torch.Tensor:
     """Weighted InfoNCE of points `pred` (n, D) against their targets table[labels] (n, D); mean over n.
@@ -25,7 +32,7 @@ def info_nce(pred: torch.Tensor, labels: torch.Tensor, table: torch.Tensor, logi
     """
     if pred.shape[0] == 0:
         return pred.sum() * 0.0
-    uniq, inv = torch.unique(labels, return_inverse=True)
+    uniq, inv = label_columns(labels, table.shape[0])
     e = F.normalize(table.index_select(0, uniq).to(pred.dtype), dim=1)
     return info_nce_from_cosines(F.normalize(pred, dim=1) @ e.T, inv, logit_scale, weights, symmetric)
 
@@ -85,7 +92,7 @@ def info_nce_linear(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor
     """`info_nce(head(h), ...)` computed through `linear_head_cosines` (training fast path)."""
     if h.shape[0] == 0:
         return h.sum() * 0.0
-    uniq, inv = torch.unique(labels, return_inverse=True)
+    uniq, inv = label_columns(labels, table.shape[0])
     e = F.normalize(table.index_select(0, uniq).to(h.dtype), dim=1)
     cos = linear_head_cosines(h, head.weight, head.bias, e)
     return info_nce_from_cosines(cos, inv, logit_scale, weights, symmetric)
@@ -103,7 +110,7 @@ def head_losses(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor, ta
     if h.shape[0] == 0:
         z = h.sum() * 0.0
         return z, z
-    uniq, inv = torch.unique(labels, return_inverse=True)
+    uniq, inv = label_columns(labels, table.shape[0])
     e = F.normalize(table.index_select(0, uniq).to(h.dtype), dim=1)
     cos = linear_head_cosines(h, head.weight, head.bias, e)
     nce = info_nce_from_cosines(cos, inv, logit_scale, weights, symmetric)

@@ -141,9 +141,10 @@ def train_step(model: AffordanceField, data: TrainData, idx: torch.Tensor, cfg: 
                              data.weight[idx], cfg.symmetric)
         align = cfg.alpha * al
     if "visual" in heads and cfg.beta:
-        sel = (data.det[idx] >= 0).nonzero().squeeze(1)[: cfg.visual_points]
+        det = data.det[idx]
+        sel = (det >= 0).nonzero().squeeze(1)[: cfg.visual_points]
         if len(sel):
-            lv, al = head_losses(h[sel], model.out_heads["visual"], data.det[idx][sel], data.det_table, scale, None,
+            lv, al = head_losses(h[sel], model.out_heads["visual"], det[sel], data.det_table, scale, None,
                                  cfg.symmetric)
             align = cfg.beta * al if align is None else align + cfg.beta * al
     if heat_pred is not None and cfg.heat_weight:

@@ -270,9 +270,10 @@ std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad
   return {rows_t, vals_t};
 }
 
-// Lazy Adam on the rows `rows` (unique) of param/exp_avg/exp_avg_sq with their gradients `grad` (m, F):
-// the update of SparseRowAdam's tensor path, fused per row.
-void sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_avg_sq, torch::Tensor rows,
+// Lazy Adam on the rows `rows` of param/exp_avg/exp_avg_sq with their gradients `grad` (m, F): the update
+// of SparseRowAdam's tensor path, fused per row. Rows must be strictly ascending (so each is updated once
+// and threads never share one): if they are not, nothing is changed and false is returned.
+bool sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_avg_sq, torch::Tensor rows,
                   torch::Tensor grad, double lr, double beta1, double beta2, double eps, double bias1,
                   double bias2) {
   TORCH_CHECK(param.is_contiguous() && exp_avg.is_contiguous() && exp_avg_sq.is_contiguous(), "contiguous state");
@@ -280,10 +281,13 @@ void sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_
   rows = rows.to(torch::kInt64).contiguous();
   grad = grad.to(torch::kFloat32).contiguous();
   const int64_t m = rows.size(0), F = param.size(1);
+  const int64_t* __restrict__ R = rows.data_ptr<int64_t>();
+  TORCH_CHECK(grad.size(0) == m && grad.size(1) == F, "grad shape mismatch");
+  for (int64_t j = 0; j < m; ++j)
+    if (R[j] < 0 || R[j] >= param.size(0) || (j > 0 && R[j] <= R[j - 1])) return false;
   float* __restrict__ Pp = param.data_ptr<float>();
   float* __restrict__ M = exp_avg.data_ptr<float>();
   float* __restrict__ Vv = exp_avg_sq.data_ptr<float>();
-  const int64_t* __restrict__ R = rows.data_ptr<int64_t>();
   const float* __restrict__ Gr = grad.data_ptr<float>();
   const float b1 = static_cast<float>(beta1), b2 = static_cast<float>(beta2);
   const float c1 = static_cast<float>(1.0 - beta1), c2 = static_cast<float>(1.0 - beta2);
@@ -308,6 +312,7 @@ void sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_
       }
     }
   });
+  return true;
 }
 
 // attention.cpp
