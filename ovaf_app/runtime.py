@@ -24,7 +24,7 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc malloc.h
 _DONE: dict[str, bool] = {}
 
 
-def keep_freed_memory(mmap_mb: int = 64, trim_mb: int = 256) -> bool:
+def keep_freed_memory(mmap_mb: int = 64, trim_mb: int = 64) -> bool:
     """Apply the allocator settings once per process (glibc Linux only); True if they are in effect."""
     if "ok" in _DONE:
         return _DONE["ok"]
