@@ -74,6 +74,18 @@ def test_threshold_picks_the_last_of_several_peaks_and_ignores_tiny_spikes():
     assert 180 <= len(sel.indices) <= 230
 
 
+def test_threshold_cuts_at_the_valley_next_to_the_answer_not_below_a_similar_neighbour():
+    # Two parts' bumps of about the same height (the upper one slightly higher) above the background:
+    # only the upper bump is selected (the prominence base of the upper peak lies below both).
+    rng = np.random.default_rng(3)
+    # A few stray points between the bumps and below them (the blends at part boundaries).
+    s = np.concatenate([rng.normal(0.25, 0.02, 20000), rng.normal(0.5, 0.004, 180), rng.normal(0.62, 0.004, 200),
+                        rng.uniform(0.53, 0.59, 6), rng.uniform(0.34, 0.47, 4)])
+    sel = select(s.astype(np.float32))
+    assert sel.mode == "auto" and 0.52 < sel.threshold < 0.6
+    assert 200 <= len(sel.indices) <= 206
+
+
 def test_threshold_without_peak_falls_back_to_quantile():
     s = np.random.default_rng(2).normal(0.3, 0.05, 50000).astype(np.float32)  # unimodal: no answer bump
     sel = select(s)

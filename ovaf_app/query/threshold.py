@@ -10,9 +10,13 @@ Automatic threshold (paper sec. 3.3: "the last prominent peak in the histogram o
      picks noise spikes instead;
   3. the last (highest-score) such peak is the answer's mode, unless selecting it would take more than
      `max_fraction` of the points (then it is the background's mode and there is no answer bump);
-     `anchor="valley"` (default) thresholds at the histogram minimum between it and the previous peak, so
-     the whole bump is selected; `anchor="peak"` uses the peak's centre as the reference code does
-     (which keeps only the upper half of the bump).
+     `anchor="valley"` (default) thresholds at the histogram minimum between it and the adjacent lower
+     peak (any peak of prominence >= `valley_prominence`; the minimum nearest the peak on ties), so the
+     whole bump and nothing of its neighbour is selected; `anchor="peak"` uses the peak's centre as the
+     reference code does (which keeps only the upper half of the bump). The adjacent peak, not the
+     prominence base: when two parts' bumps are about as high (banana and apple for "the yellow fruit"),
+     the base of the upper one lies below both and its minimum would take the neighbour in too (sample
+     scenes, field kitchen / lab mIoU 58.3 / 66.5 -> 61.1 / 67.1; fusion baseline 57.2 / 66.5 -> 57.0 / 65.7).
 Fallback (mode "fallback"), never an exception: when there is no such peak, the `fallback_quantile`
 quantile of the finite scores. Constant or all-NaN scores select nothing. NaN scores are never selected.
 """
@@ -33,6 +37,7 @@ class ThresholdConfig:
     max_fraction: float = 0.4         # a "peak" that selects more than this is the background
     fallback_quantile: float = 0.99
     anchor: str = "valley"            # "valley" or "peak"
+    valley_prominence: float = 0.3    # peaks that bound a valley (lower than `prominence`: any real bump)
     range_quantile: float = 0.0       # histogram over [this quantile, max] (0 = [min, max])
 
 
@@ -89,13 +94,17 @@ def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tu
     peaks, props = find_peaks(h, prominence=cfg.prominence)
     peaks = peaks - 1
     bases = np.clip(props["left_bases"] - 1, 0, cfg.bins - 1) if len(peaks) else np.zeros(0, int)
+    bounds = np.sort(find_peaks(h, prominence=min(cfg.valley_prominence, cfg.prominence))[0] - 1)
     tail = np.cumsum(counts[::-1])[::-1]          # tail[i] = points in bins >= i
     min_pts = max(cfg.min_peak_points, cfg.min_peak_fraction * n)
     for p, b in sorted(zip(peaks.tolist(), bases.tolist()), reverse=True):
         if cfg.anchor == "peak":
             thr, start = float(centres[p]), p
         else:
-            valley = b + int(np.argmin(smooth[b:p + 1]))
+            k = int(np.searchsorted(bounds, p))            # bounds[k - 1]: the adjacent lower peak
+            lo = max(b, int(bounds[k - 1])) if k > 0 else b
+            seg = smooth[lo:p + 1]
+            valley = lo + len(seg) - 1 - int(np.argmin(seg[::-1]))
             thr, start = float(edges[valley]), valley
         mass = tail[start] if start < cfg.bins else 0
         if mass < min_pts:
