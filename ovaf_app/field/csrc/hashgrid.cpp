@@ -11,6 +11,8 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
+#include <cstring>
 #include <mutex>
 #include <type_traits>
 #include <cmath>
@@ -125,14 +127,73 @@ constexpr int64_t kPrefetchAhead = 8;
 // entry order (point order, corner order) - a fixed order, so the sums are deterministic. Compared with a
 // scatter into a table-sized scratch buffer this touches no memory beyond the batch's own, and yields the
 // rows already ascending. `sort_level` fills the work buffers and counts the rows; `sum_level` writes them.
+// Dense levels (at most 2^T rows, mostly far fewer) instead accumulate into a level-sized buffer that stays
+// in cache (`scatter_dense` / `emit_dense`): the same sums in the same order, without the sort.
 struct LevelWork {
   std::vector<uint32_t> key, ent, key2, ent2;
   std::vector<float> ws;
+  std::vector<float> acc;      // dense levels: (level rows, F) sums, all zero between calls
+  std::vector<uint8_t> flag;   // dense levels: rows touched by this call
+  std::vector<int64_t> list;   // dense levels: touched rows (level-local), ascending
+  bool dense = false;
   int64_t rows = 0;
 };
 
+template <int64_t FF>
+void scatter_dense(const Grid& g, const Level& lv, const float* __restrict__ P, const float* __restrict__ G,
+                   int64_t n, int64_t n_levels, int64_t l, int64_t Fr, LevelWork& wk) {
+  const int64_t F = FF > 0 ? FF : Fr;
+  const int64_t size = lv.stride2 * lv.stride1;
+  if (static_cast<int64_t>(wk.flag.size()) != size || static_cast<int64_t>(wk.acc.size()) != size * F) {
+    wk.acc.assign(static_cast<size_t>(size * F), 0.0f);
+    wk.flag.assign(static_cast<size_t>(size), 0);
+  }
+  float* __restrict__ A = wk.acc.data();
+  uint8_t* __restrict__ U = wk.flag.data();
+  int64_t row[8];
+  float w[8], u[3];
+  for (int64_t i = 0; i < n; ++i) {
+    normalise(g, P + 3 * i, u);
+    corners(g, lv, u, row, w);
+    const float* __restrict__ gi = G + (i * n_levels + l) * F;
+    for (int c = 0; c < 8; ++c) {
+      float* __restrict__ a = A + (row[c] - lv.offset) * F;
+      for (int64_t q = 0; q < F; ++q) a[q] += w[c] * gi[q];
+    }
+    for (int c = 0; c < 8; ++c) U[row[c] - lv.offset] = 1;  // after the float writes: byte stores alias all
+  }
+  wk.list.clear();
+  int64_t r = 0;
+  for (; r + 8 <= size; r += 8) {  // 8 flags at a time: most words of a big level are untouched
+    uint64_t word;
+    std::memcpy(&word, U + r, 8);
+    if (word == 0) continue;
+    for (int64_t q = r; q < r + 8; ++q)
+      if (U[q]) wk.list.push_back(q);
+  }
+  for (; r < size; ++r)
+    if (U[r]) wk.list.push_back(r);
+  wk.dense = true;
+  wk.rows = static_cast<int64_t>(wk.list.size());
+}
+
+void emit_dense(const Level& lv, int64_t F, LevelWork& wk, int64_t* __restrict__ rows_out,
+                float* __restrict__ vals_out) {
+  float* __restrict__ A = wk.acc.data();
+  for (int64_t j = 0; j < wk.rows; ++j) {
+    const int64_t r = wk.list[j];
+    rows_out[j] = r + lv.offset;
+    for (int64_t q = 0; q < F; ++q) {
+      vals_out[j * F + q] = A[r * F + q];
+      A[r * F + q] = 0.0f;
+    }
+    wk.flag[r] = 0;
+  }
+}
+
 void sort_level(const Grid& g, const Level& lv, const float* __restrict__ P, int64_t n, LevelWork& wk) {
   const int64_t m = n * 8;
+  wk.dense = false;
   for (auto* v : {&wk.key, &wk.ent, &wk.key2, &wk.ent2}) v->resize(m);  // capacity persists between calls
   wk.ws.resize(m);
   uint32_t* key = wk.key.data();
@@ -251,8 +312,27 @@ std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad
   static std::vector<LevelWork> pool;
   std::lock_guard<std::mutex> lock(mu);
   if (static_cast<int64_t>(pool.size()) < n_levels) pool.resize(n_levels);
-  at::parallel_for(0, n_levels, 1, [&](int64_t b, int64_t e) {
-    for (int64_t l = b; l < e; ++l) sort_level(g, g.levels[l], P, n, pool[l]);
+  // Levels go to threads dynamically, hashed (sorted, the slower ones) first: a static split would give one
+  // thread the cheap dense levels and the other the hashed ones.
+  std::vector<int64_t> order;
+  for (int64_t l = n_levels - 1; l >= 0; --l)
+    if (!g.levels[l].dense) order.push_back(l);
+  for (int64_t l = n_levels - 1; l >= 0; --l)
+    if (g.levels[l].dense) order.push_back(l);
+  const int64_t slots = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n_levels));
+  auto each_level = [&](auto&& work) {
+    std::atomic<int64_t> next{0};
+    at::parallel_for(0, slots, 1, [&](int64_t, int64_t) {
+      for (int64_t k = next++; k < n_levels; k = next++) work(order[k]);
+    });
+  };
+  dispatch_features(F, [&](auto ff) {
+    each_level([&](int64_t l) {
+      if (g.levels[l].dense)
+        scatter_dense<decltype(ff)::value>(g, g.levels[l], P, G, n, n_levels, l, F, pool[l]);
+      else
+        sort_level(g, g.levels[l], P, n, pool[l]);
+    });
   });
   // Levels own ascending, disjoint row ranges: their results concatenate into one ascending list.
   std::vector<int64_t> start(n_levels + 1, 0);
@@ -262,8 +342,10 @@ std::vector<torch::Tensor> encode_backward(torch::Tensor xyz, torch::Tensor grad
   int64_t* R = rows_t.data_ptr<int64_t>();
   float* V = vals_t.data_ptr<float>();
   dispatch_features(F, [&](auto ff) {
-    at::parallel_for(0, n_levels, 1, [&](int64_t b, int64_t e) {
-      for (int64_t l = b; l < e; ++l)
+    each_level([&](int64_t l) {
+      if (pool[l].dense)
+        emit_dense(g.levels[l], F, pool[l], R + start[l], V + start[l] * F);
+      else
         sum_level<decltype(ff)::value>(g.levels[l], G, n, n_levels, l, F, pool[l], R + start[l], V + start[l] * F);
     });
   });
