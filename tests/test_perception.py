@@ -167,6 +167,34 @@ def test_text_encoder_real_sbert_normalised_cached(text, tmp_path, monkeypatch):
     assert text.in_disk_cache(sents[0]) and list((tmp_path / "text-emb").glob("*.npz"))
 
 
+def test_text_encoder_direct_path_equals_sentence_transformers(text):
+    # Few new texts skip sentence-transformers' batching (mean pooling done here): same embeddings.
+    assert text._direct is not None
+    texts = ["open the fridge", "a longer instruction: lift the black kettle by its handle to pour hot water", "x"]
+    ref = text._model.encode(texts, normalize_embeddings=True, convert_to_numpy=True)
+    np.testing.assert_allclose(text._encode_new(texts, 64) / np.linalg.norm(text._encode_new(texts, 64), axis=1,
+                                                                             keepdims=True), ref, atol=1e-5)
+    np.testing.assert_allclose(text._encode_new(texts[1:2], 64)[0] / np.linalg.norm(text._encode_new(texts[1:2], 64)),
+                               ref[1], atol=1e-5)
+
+
+def test_text_encoder_writes_the_disk_cache_in_batches_and_at_exit(text, tmp_path, monkeypatch):
+    from ovaf_app.perception import text as text_mod
+
+    monkeypatch.setenv("OVAF_CACHE", str(tmp_path / "a"))
+    text.encode(["a single new query for the batch test"])
+    assert not list((tmp_path / "a").glob("text-emb/*.npz"))         # one typed query: not written yet
+    text.encode([f"batch text {i}" for i in range(text_mod.FLUSH_EVERY)])
+    assert list((tmp_path / "a").glob("text-emb/*.npz"))             # a big batch is written at once
+    assert text.in_disk_cache("a single new query for the batch test")
+    # A process that encodes one query and exits leaves it in the cache.
+    code = ("from ovaf_app.perception.text import TextEncoder; TextEncoder.load().encode(['exit flush query'])")
+    env = {**os.environ, "OVAF_CACHE": str(tmp_path / "b")}
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True, timeout=120)
+    monkeypatch.setenv("OVAF_CACHE", str(tmp_path / "b"))
+    assert text.in_disk_cache("exit flush query")
+
+
 def test_text_encoder_missing_model_is_one_line_error(tmp_path):
     from ovaf_app.perception.text import TextEncoder
 
