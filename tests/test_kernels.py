@@ -49,6 +49,27 @@ def test_folded_attention_equals_plain_attention(heat, use_native):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("raw_grad", [True, False])
+@pytest.mark.parametrize("use_native", [True, False])
+def test_attention_with_the_neighbour_projection_inside_equals_projecting_first(use_native, raw_grad):
+    if use_native and native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    torch.manual_seed(2)
+    att, proj = TokenAttention(16, 4), torch.nn.Linear(6, 16)
+    with torch.no_grad():
+        att.qkv.bias.normal_()
+        proj.bias.normal_()
+    att.use_native = use_native
+    centre, _, pos, heat = inputs(heat=True, seed=3)
+    raw = torch.randn(37, 4, 6, generator=torch.Generator().manual_seed(4)).requires_grad_(raw_grad)
+    ref, fast = att.fuse(centre, proj(raw), pos, heat), att.fuse(centre, raw, pos, heat, proj=proj)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    wts = torch.randn(ref.shape, generator=torch.Generator().manual_seed(5))
+    leaves = [centre, pos, heat, *proj.parameters(), *att.parameters()] + ([raw] if raw_grad else [])
+    for a, b in zip(torch.autograd.grad((fast * wts).sum(), leaves), torch.autograd.grad((ref * wts).sum(), leaves)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
 def test_attention_weights_follow_the_scores():
     """A token aligned with the query dominates: the output moves towards that token's value."""
     torch.manual_seed(1)

@@ -43,10 +43,12 @@ class TokenAttention(nn.Module):
         return self.out((att[..., None] * v).sum(1).reshape(n, d))
 
     def fuse(self, centre: torch.Tensor, neigh: torch.Tensor, pos: torch.Tensor,
-             heat: torch.Tensor | None) -> torch.Tensor:
-        """t_0 + attention(tokens) for t_0 = centre + pos[0] + heat, t_j = neigh[:, j-1] + pos[j] + heat.
+             heat: torch.Tensor | None, proj: nn.Linear | None = None) -> torch.Tensor:
+        """t_0 + attention(tokens) for t_0 = centre + pos[0] + heat, t_j = x_j + pos[j] + heat.
 
-        centre (N, D), neigh (N, K, D), pos (K + 1, D) token position embeddings, heat (N, D) or None.
+        centre (N, D), pos (K + 1, D) token position embeddings, heat (N, D) or None; x_j = neigh[:, j-1] for
+        neigh (N, K, D) tokens, or x_j = proj(neigh[:, j-1]) for raw neighbour features (N, K, E) and a
+        Linear(E, D) `proj` (applied inside the kernel, so the (N, K, D) tokens are never stored).
         """
         t0 = centre + pos[0] if heat is None else centre + pos[0] + heat
         d, hh, dh = t0.shape[1], self.heads, self.dh
@@ -56,16 +58,21 @@ class TokenAttention(nn.Module):
         m = torch.einsum("hek,hed->khd", wq.reshape(hh, dh, d), wk.reshape(hh, dh, d)).reshape(d, hh * d) * scale
         b = torch.einsum("he,hed->hd", bq.reshape(hh, dh), wk.reshape(hh, dh, d)).reshape(hh * d) * scale
         r = torch.addmm(b, t0, m).reshape(-1, hh, d)
-        u = self._mix(t0, neigh, pos[1:], heat, r)                                       # (N, H, D)
+        u = self._mix(t0, neigh, pos[1:], heat, r, proj)                                 # (N, H, D)
         wvo = torch.einsum("khe,hed->hdk", self.out.weight.reshape(d, hh, dh), wv.reshape(hh, dh, d))
         return t0 + torch.addmm(self.out.bias + self.out.weight @ bv, u.reshape(-1, hh * d), wvo.reshape(hh * d, d))
 
-    def _mix(self, t0, neigh, pos, heat, r) -> torch.Tensor:
+    def _mix(self, t0, neigh, pos, heat, r, proj: nn.Linear | None = None) -> torch.Tensor:
         """U_h = sum_j softmax_j(t_j . R_h) t_j -> (N, H, D)."""
-        args = (t0, neigh, pos, heat, r)
+        w = proj.weight if proj is not None else None
+        args = (t0, neigh, pos, heat, r, w)
         if self.use_native and all(a is None or (a.device.type == "cpu" and a.dtype == torch.float32) for a in args):
             if native.kernels() is not None:
-                return _NativeMix.apply(t0, neigh, pos, heat, r)
+                if proj is None:
+                    return _NativeMix.apply(t0, neigh, pos, heat, r, None)
+                return _NativeMix.apply(t0, neigh, pos + proj.bias, heat, r, proj.weight)
+        if proj is not None:
+            neigh = proj(neigh)
         rest = neigh + pos if heat is None else neigh + pos + heat[:, None]
         tokens = torch.cat([t0[:, None], rest], 1)                                       # (N, S, D)
         att = (tokens[:, :, None, :] * r[:, None]).sum(-1).softmax(1)                    # (N, S, H)
@@ -73,17 +80,22 @@ class TokenAttention(nn.Module):
 
 
 class _NativeMix(torch.autograd.Function):
+    """Kernel mixing; `w` (D, E) set: `neigh` holds raw (N, K, E) features projected in the kernel (bias in pos)."""
+
     @staticmethod
-    def forward(ctx, t0, neigh, pos, heat, r):
+    def forward(ctx, t0, neigh, pos, heat, r, w):
         t0, neigh, pos, r = (a.contiguous() for a in (t0, neigh, pos, r))
         he = heat.contiguous() if heat is not None else t0.new_empty(0)
-        u, att = native.kernels().attention_forward(t0, neigh, pos, he, r)
-        ctx.save_for_backward(t0, neigh, pos, he, r, att)
-        ctx.has_heat = heat is not None
+        wt = w.detach().T.contiguous() if w is not None else t0.new_empty(0)
+        u, att = native.kernels().attention_forward(t0, neigh, pos, he, r, wt)
+        ctx.save_for_backward(t0, neigh, pos, he, r, att, wt)
+        ctx.has_heat, ctx.has_w = heat is not None, w is not None
         return u
 
     @staticmethod
     def backward(ctx, gu):
-        t0, neigh, pos, he, r, att = ctx.saved_tensors
-        dt0, dnb, dhe, dr = native.kernels().attention_backward(gu, t0, neigh, pos, he, r, att)
-        return dt0, dnb, dnb.sum(0), (dhe if ctx.has_heat else None), dr
+        t0, neigh, pos, he, r, att, wt = ctx.saved_tensors
+        dt0, dnb, dhe, dr, dpos, dwt = native.kernels().attention_backward(gu, t0, neigh, pos, he, r, att, wt,
+                                                                           ctx.needs_input_grad[1])
+        return (dt0, dnb if ctx.needs_input_grad[1] else None, dpos, (dhe if ctx.has_heat else None), dr,
+                dwt.T if ctx.has_w else None)

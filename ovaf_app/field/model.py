@@ -117,14 +117,14 @@ class AffordanceField(nn.Module):
             nb = (xyz[:, None, :] + self.offsets[None].to(xyz.dtype)).reshape(n * k, 3)
             # Context lookups: no gradient into the table (its rows are trained by their own points'
             # centre lookups), which keeps the sparse backward to one scatter of the centre corners.
-            neigh = self.neighbour(self.grid(nb, c.neighbour_levels, table_grad=False)).reshape(n, k, -1)
+            raw = self.grid(nb, c.neighbour_levels, table_grad=False).reshape(n, k, -1)
             if c.variant == "concat":
-                tokens = torch.cat([centre[:, None], neigh], 1) + self.token_pos
+                tokens = torch.cat([centre[:, None], self.neighbour(raw)], 1) + self.token_pos
                 if he is not None:
                     tokens = tokens + he[:, None]
                 fused = self.fuse(tokens.reshape(n, -1))
-            else:
-                fused = self.attn.fuse(centre, neigh, self.token_pos, he)  # = t_0 + attn(tokens)
+            else:  # = t_0 + attn(tokens); the neighbour projection runs inside the attention kernel
+                fused = self.attn.fuse(centre, raw, self.token_pos, he, proj=self.neighbour)
         else:
             fused = centre if he is None else centre + he
         return self.mlp(self.norm(fused)), heat_pred

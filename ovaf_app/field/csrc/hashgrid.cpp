@@ -398,9 +398,10 @@ bool sparse_adam_(torch::Tensor param, torch::Tensor exp_avg, torch::Tensor exp_
 }
 
 // attention.cpp
-std::vector<at::Tensor> attention_forward(at::Tensor t0, at::Tensor nb, at::Tensor pos, at::Tensor he, at::Tensor R);
+std::vector<at::Tensor> attention_forward(at::Tensor t0, at::Tensor nb, at::Tensor pos, at::Tensor he, at::Tensor R,
+                                          at::Tensor W);
 std::vector<at::Tensor> attention_backward(at::Tensor gU, at::Tensor t0, at::Tensor nb, at::Tensor pos,
-                                           at::Tensor he, at::Tensor R, at::Tensor A);
+                                           at::Tensor he, at::Tensor R, at::Tensor A, at::Tensor W, bool want_dnb);
 
 // losses.cpp
 std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double scale, at::Tensor weights,
