@@ -317,8 +317,10 @@ def test_features_are_the_posterior_mean_of_the_label_embeddings(trained, tmp_pa
     dec = model.features(pts)["affordance"]
     with torch.no_grad():
         raw = torch.nn.functional.normalize(model(pts)["affordance"], dim=1)
-        want = torch.nn.functional.normalize(torch.softmax(model.logit_scale() * raw @ table.T, 1) @ table, dim=1)
+        scale = model.logit_scale() * model.config.decode_scale
+        want = torch.nn.functional.normalize(torch.softmax(scale * raw @ table.T, 1) @ table, dim=1)
     torch.testing.assert_close(dec, want)
+    assert model.config.decode_scale == FieldConfig().decode_scale < 1.0
     # Decoding sharpens: decoded features sit closer to their label's embedding than the raw outputs do.
     lab = torch.as_tensor(labels.aff_id[::7]).long()
     assert (dec * table[lab]).sum(1).mean() > (raw * table[lab]).sum(1).mean()
@@ -333,6 +335,11 @@ def test_features_are_the_posterior_mean_of_the_label_embeddings(trained, tmp_pa
     m_old, _ = load_field(old, store)
     assert m_old.labels_affordance.shape[0] == 0
     torch.testing.assert_close(m_old.features(pts)["affordance"], raw)
+    # A softer decode (smaller decode_scale) keeps more of the other labels in the mean.
+    m_soft = type(model)(model.config.replace(decode_scale=0.2), tuple(meta["bounds"]), 16, 24)
+    m_soft.load_state_dict(model.state_dict())
+    soft = m_soft.features(pts)["affordance"]
+    assert (soft * table[lab]).sum(1).mean() < (dec * table[lab]).sum(1).mean()
     # decode_labels=False gives the raw outputs too.
     cfg = model.config.replace(decode_labels=False)
     m_raw = type(model)(cfg, tuple(meta["bounds"]), 16, 24)

@@ -62,6 +62,12 @@ class FieldConfig:
     # softmax(s cos) (model.py); False: the raw head outputs. Seeds 0/1, kitchen / lab mIoU: raw 57.7 / 56.2,
     # decoded 58.9 / 59.3 (sample_power 0).
     decode_labels: bool = True
+    # Decoding divides the classifier's confidence: posterior softmax(decode_scale * s cos) with the learned s.
+    # The training loss sees each batch's labels with the counts and masking of eq. 4, not the whole table
+    # at once, so its scale is slightly over-confident for the full-table posterior. Kitchen / lab mIoU
+    # (accuracy): 0.25: 56.5 / 65.2 (0.73 / 0.83), 0.5: 61.1 / 67.5 (0.77 / 0.86), 0.75: 61.1 / 68.2 (0.77 /
+    # 0.86), 1: 61.1 / 67.1 (0.77 / 0.83), 2: 60.0 / 67.2 (0.75 / 0.83).
+    decode_scale: float = 0.75
     max_logit_scale: float = 100.0
     # Training.
     batch: int = 8192
@@ -92,6 +98,8 @@ class FieldConfig:
             raise ValueError(f"unknown field variant {self.variant!r} (expected one of {', '.join(VARIANTS)})")
         if self.dim % self.heads:
             raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads}")
+        if not self.decode_scale > 0:
+            raise ValueError(f"decode_scale must be > 0, got {self.decode_scale}")
         if not 0 < self.neighbour_levels <= self.levels:
             raise ValueError(f"neighbour_levels must be in 1..levels ({self.levels})")
 

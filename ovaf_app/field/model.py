@@ -17,7 +17,8 @@ everywhere, including points it never saw, and is trained on the input it is que
 
 Query-time decoding (`features`, config `decode_labels`): the contrastive training makes each head a
 classifier over its training labels, p(c | p) = softmax_c(s cos(f(p), e_c)) with the learned logit scale s.
-The cached feature is the posterior mean of the label embeddings, normalise(sum_c p(c | p) e_c), instead of
+The cached feature is the posterior mean of the label embeddings, normalise(sum_c p(c | p) e_c) (with the
+scale times config `decode_scale`, a calibration of the batch-trained scale for the full table), instead of
 the raw output f(p): where the field is sure, the feature is its label's embedding exactly (the raw output
 only approaches it, by a different amount per point), and the interpolated blends at part boundaries are
 pushed to one side, so each part's scores form one tight histogram bump the automatic threshold can
@@ -144,7 +145,7 @@ class AffordanceField(nn.Module):
         table = getattr(self, f"labels_{name}")
         if not self.config.decode_labels or table.shape[0] == 0:
             return f
-        post = torch.softmax(self.logit_scale() * (f @ table.T), dim=1)
+        post = torch.softmax(self.logit_scale() * self.config.decode_scale * (f @ table.T), dim=1)
         return F.normalize(post @ table, dim=1)
 
     @torch.no_grad()

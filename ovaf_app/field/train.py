@@ -244,7 +244,8 @@ def compute_features(model: AffordanceField, xyz: np.ndarray, meta: dict[str, An
 
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """Config keys that must match to resume (schedule lengths and evaluation settings may change)."""
-    free = {"max_steps", "min_steps", "patience", "checkpoint_every", "eval_every", "eval_batch", "feature_rank"}
+    free = {"max_steps", "min_steps", "patience", "checkpoint_every", "eval_every", "eval_batch", "feature_rank",
+            "decode_scale"}
     return {k: v for k, v in cfg.items() if k not in free}
 
 
