@@ -20,8 +20,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repeats (smoke run)")
 
 
+def _settle() -> None:
+    """Flush the previous section's written files before the next one starts: the kernel's writeback of a
+    freshly ingested scene otherwise competes for the two cores during the next section's first seconds
+    (measured: training steps 41 ms instead of 36 ms right after `ingest`)."""
+    if hasattr(os, "sync"):
+        os.sync()
+    time.sleep(1.0)
+
+
 def _run_section(name: str, quick: bool, out_dir: Path) -> dict:
     cmd = [sys.executable, "-m", "ovaf_app.benchmarks", name] + (["--quick"] if quick else [])
+    _settle()
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OVAF_BENCH_OUT": str(out_dir)})
     for line in proc.stdout.splitlines():

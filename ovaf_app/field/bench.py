@@ -59,11 +59,12 @@ def train_throughput(cfg: FieldConfig, repeats: int = 7, threads: int | None = N
         g = torch.Generator().manual_seed(0)
         times, cpu = [], []
         with frozen_gc():  # as train_field's loop
-            for i in range(repeats + 2):
+            warm = 5  # first steps allocate the optimiser state and fault the table in
+            for i in range(repeats + warm):
                 idx = torch.randint(len(labels), (cfg.batch,), generator=g)
                 t, c = time.perf_counter(), time.process_time()
                 train_step(model, data, idx, cfg, opts)
-                if i >= 2:
+                if i >= warm:
                     times.append(time.perf_counter() - t)
                     cpu.append(time.process_time() - c)
         return cfg.batch / statistics.median(times), cfg.batch / statistics.median(cpu)
@@ -140,7 +141,7 @@ def _load() -> float:
 
 def run(quick: bool = False) -> dict:
     cfg = FieldConfig.preset("default")
-    reps = 3 if quick else 15  # steps are ~40 ms: a longer median costs nothing and steadies the figure
+    reps = 3 if quick else 25  # steps are ~40 ms: a longer median costs nothing and steadies the figure
     wall, _ = train_throughput(cfg, repeats=reps)
     wall1, cpu1 = train_throughput(cfg, repeats=reps, threads=1)
     from . import native
