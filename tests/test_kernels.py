@@ -64,9 +64,8 @@ def test_attention_with_the_neighbour_projection_inside_equals_projecting_first(
     raw = torch.randn(37, 4, 6, generator=torch.Generator().manual_seed(4)).requires_grad_(raw_grad)
     ref, fast = att.fuse(centre, proj(raw), pos, heat), att.fuse(centre, raw, pos, heat, proj=proj)
     torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
-    wts = torch.randn(ref.shape, generator=torch.Generator().manual_seed(5))
-    leaves = [centre, pos, heat, *proj.parameters(), *att.parameters()] + ([raw] if raw_grad else [])
-    for a, b in zip(torch.autograd.grad((fast * wts).sum(), leaves), torch.autograd.grad((ref * wts).sum(), leaves)):
+    tensors = [centre, pos, heat, *proj.parameters()] + ([raw] if raw_grad else [])
+    for a, b in zip(grads(fast, tensors, att), grads(ref, tensors, att)):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 

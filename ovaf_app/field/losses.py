@@ -90,12 +90,7 @@ def info_nce_linear(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor
                     logit_scale: torch.Tensor, weights: torch.Tensor | None = None,
                     symmetric: bool = True) -> torch.Tensor:
     """`info_nce(head(h), ...)` computed through `linear_head_cosines` (training fast path)."""
-    if h.shape[0] == 0:
-        return h.sum() * 0.0
-    uniq, inv = label_columns(labels, table.shape[0])
-    e = F.normalize(table.index_select(0, uniq).to(h.dtype), dim=1)
-    cos = linear_head_cosines(h, head.weight, head.bias, e)
-    return info_nce_from_cosines(cos, inv, logit_scale, weights, symmetric)
+    return head_losses(h, head, labels, table, logit_scale, weights, symmetric)[0]
 
 
 def head_losses(h: torch.Tensor, head: torch.nn.Linear, labels: torch.Tensor, table: torch.Tensor,
