@@ -139,3 +139,34 @@ def test_fusion_baseline_averages_back_projected_label_embeddings(gt_store):
         vis = cache.similarity("visual", det_emb[0] + det_emb[1])
         assert vis[0] == pytest.approx(1.0, abs=2e-3) and vis[5] == 0.0
     assert set(fusion_cache(gt_store, ls, object_only=True).heads) == {"visual"}
+
+
+def test_seed_spread_trains_other_seeds_and_summarises(tmp_path, gt_store):
+    from ovaf_app.eval.benchmark import ensure_field, evaluate_engine, seed_spread
+    from ovaf_app.field.io import read_field_meta
+    from ovaf_app.perception.pipeline import ensure_labels
+    from ovaf_app.query.engine import QueryEngine
+
+    labels = ensure_labels(gt_store, progress=False)
+    queries = gt_store.queries()
+    first = ensure_field(gt_store, labels, tmp_path / "oracle-tiny-full.ovaf", "full", "tiny", False)
+    m0 = evaluate_engine(QueryEngine(gt_store, first), gt_store, queries)[0]
+    spread = seed_spread(gt_store, labels, queries, tmp_path, "oracle", "tiny", 2, m0, False)
+    other = tmp_path / "oracle-tiny-full-seed1.ovaf"
+    assert other.is_file() and read_field_meta(other)["config"]["seed"] == 1
+    assert read_field_meta(first)["config"]["seed"] == 0
+    assert spread["seeds"] == [0, 1] and spread["mIoU"][0] == m0["mIoU"]
+    assert spread["mIoU_mean"] == pytest.approx(np.mean(spread["mIoU"]))
+    assert spread["mIoU_std"] == pytest.approx(np.std(spread["mIoU"]))
+    report = {"scenes": [{"scene": "oracle", "methods": {"full": m0, "fusion": m0}, "seeds": spread}]}
+    md = markdown_table(report)
+    assert "## Seed spread of the full field" in md
+    assert f"{spread['mIoU_mean']:.1f} ± {spread['mIoU_std']:.1f}" in md
+
+
+def test_benchmark_rejects_bad_seed_count_before_writing(tmp_path, capsys):
+    out = tmp_path / "bench"
+    rc = cli_main(["eval", "--benchmark", "--seeds", "0", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--seeds" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()

@@ -1,7 +1,7 @@
 """`ovaf eval`: score a field against a scene's ground truth, or run the benchmark on the sample scenes.
 
   ovaf eval SCENE --field FIELD [--queries FILE] [--json OUT]   per-query IoU/precision/recall, mIoU etc.
-  ovaf eval --benchmark [--scenes kitchen,lab] [--out DIR]       Table-1 style comparison, plots, JSON
+  ovaf eval --benchmark [--scenes kitchen,lab] [--out DIR] [--seeds N]   Table-1 style comparison, plots, JSON
 """
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", help="folder for generated scenes and trained fields (default: sample_scenes/ and models/benchmark/)")
     p.add_argument("--preset", help="field preset for the benchmark (default 'default'; 'fast' with --quick)")
     p.add_argument("--quick", action="store_true", help="benchmark with fewer noise levels and the fast preset")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="benchmark: also train the full field with seeds 1..N-1 and report the spread (default 1)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
 
 
@@ -36,7 +38,7 @@ def _benchmark(args: argparse.Namespace) -> int:
     if not scenes or bad:
         raise OvafError(f"--scenes: unknown sample scene(s) {', '.join(bad) or '(none)'} (known: kitchen, lab)")
     report = run_benchmark(args.out, scenes, cache=args.cache, preset=args.preset or ("fast" if args.quick else "default"),
-                           quick=args.quick)
+                           quick=args.quick, seeds=args.seeds)
     print((Path(args.out) / "benchmark.md").read_text())
     print(f"wrote {Path(args.out) / 'benchmark.json'}, benchmark.md and {len(report['plots'])} plots")
     return 0

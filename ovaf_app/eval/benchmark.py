@@ -3,8 +3,12 @@
 Per scene (generated into the cache folder when missing, labelled with the default simulated-perception
 noise): the full field, the field variants (visual_only, affordance_only, concat, no_neighbourhood), the
 training-free 2D-to-3D fusion baseline and the object-level baseline (eval/baselines.py), all through the
-same QueryEngine and metrics. Robustness: the full field and the fusion baseline against the perception
-noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder.
+same QueryEngine and metrics. The query engine's segment prior (query/engine.py) is ablated too: the full
+field and the fusion baseline without it ("no_segment_prior", "fusion_no_segment_prior"; fusion without it
+is the baseline exactly as ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full
+field is also trained with seeds 1..seeds-1 and the spread is reported (one field's score moves by a few
+mIoU points from seed to seed on these 37-44 queries). Robustness: the full field and the fusion baseline
+against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder.
 Scenes are the shared sample scenes (pipeline.ensure_sample_scene) and fields are cached in
 models/benchmark/<scene>-<preset>-<method>[-noise<x>].ovaf (or CACHE/scenes, CACHE/fields with --cache),
 so a rerun only evaluates.
@@ -17,18 +21,24 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..errors import OvafError
 from ..io_utils import atomic_path, write_json
 from ..scene.store import SceneStore
 from .metrics import evaluate
 
 VARIANTS = ("full", "visual_only", "affordance_only", "concat", "no_neighbourhood")
 BASELINES = ("fusion", "object_level")
+# Query-engine ablations: method -> the method whose features it queries without the segment prior.
+NO_PRIOR = {"no_segment_prior": "full", "fusion_no_segment_prior": "fusion"}
+METHODS = VARIANTS + ("no_segment_prior",) + BASELINES + ("fusion_no_segment_prior",)
+MAX_SEEDS = 10
 NOISE_LEVELS = (0.0, 0.5, 1.0, 1.5, 2.0)
 QUICK_NOISE_LEVELS = (0.0, 1.0, 2.0)
 METHOD_NAMES = {
     "full": "OVA field (full)", "visual_only": "Visual emb. only", "affordance_only": "Affordance emb. only",
     "concat": "Concat fusion", "no_neighbourhood": "No neighbourhood",
     "fusion": "2D-to-3D fusion (training-free)", "object_level": "Object-level (CLIP-Fields-style)",
+    "no_segment_prior": "OVA field, no segment prior", "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
 }
 
 
@@ -60,11 +70,14 @@ def fields_dir(cache: Path | None) -> Path:
     return cache / "fields"
 
 
-def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: str, progress: bool) -> Path:
+def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: str, progress: bool,
+                 seed: int | None = None) -> Path:
     from ..field.config import FieldConfig
     from ..pipeline import field_is_current
 
     config = FieldConfig.preset(preset).replace(variant=variant)
+    if seed is not None:
+        config = config.replace(seed=int(seed))
     if not field_is_current(path, store, config):
         from ..field.train import train_field
 
@@ -79,7 +92,7 @@ def evaluate_engine(engine, store: SceneStore, queries: list[dict]) -> tuple[dic
 
 
 def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[float, ...], progress: bool,
-              methods: tuple[str, ...] = VARIANTS + BASELINES) -> dict[str, Any]:
+              methods: tuple[str, ...] = METHODS, seeds: int = 1) -> dict[str, Any]:
     from ..perception.pipeline import ensure_labels
     from ..query.engine import QueryEngine
     from .baselines import fusion_cache
@@ -91,19 +104,26 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     labels = ensure_labels(store, progress=progress)
     out: dict[str, Any] = {"scene": kind, "points": len(store.cloud()), "queries": len(queries), "methods": {}}
     hist_example = None
-    for m in methods:
-        t0 = time.perf_counter()
+
+    def engine(m: str, smoothing: float | None = None):
         if m in VARIANTS:
             fp = ensure_field(store, labels, fields / f"{kind}-{preset}-{m}.ovaf", m, preset, progress)
-            engine = QueryEngine(store, fp)
-        else:
-            engine = QueryEngine.from_cache(store, fusion_cache(store, labels, object_only=(m == "object_level")))
-        metrics, results = evaluate_engine(engine, store, queries)
+            return QueryEngine(store, fp, smoothing=smoothing)
+        if m in NO_PRIOR:
+            return engine(NO_PRIOR[m], smoothing=0.0)
+        return QueryEngine.from_cache(store, fusion_cache(store, labels, object_only=(m == "object_level")),
+                                      smoothing=smoothing)
+
+    for m in methods:
+        t0 = time.perf_counter()
+        metrics, results = evaluate_engine(engine(m), store, queries)
         metrics["seconds"] = time.perf_counter() - t0
         out["methods"][m] = metrics
         if m == "full":
             hist_example = (results[0].query, results[0].scores, results[0].threshold)
         _log(f"{kind}/{m}: mIoU {metrics['mIoU']:.1f} acc {metrics['accuracy']:.2f}", progress)
+    if seeds > 1 and "full" in out["methods"]:
+        out["seeds"] = seed_spread(store, labels, queries, fields, kind, preset, seeds, out["methods"]["full"], progress)
     curve = []
     for level in noise_levels:
         row: dict[str, float] = {"noise": level}
@@ -124,6 +144,23 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     return out
 
 
+def seed_spread(store: SceneStore, labels, queries: list[dict], fields: Path, kind: str, preset: str, seeds: int,
+                seed0: dict[str, Any], progress: bool) -> dict[str, Any]:
+    """The full field's mIoU / accuracy for seeds 0..seeds-1 (seed 0 = the `full` row), with mean and std."""
+    from ..query.engine import QueryEngine
+
+    miou, acc = [float(seed0["mIoU"])], [float(seed0["accuracy"])]
+    for k in range(1, seeds):
+        fp = ensure_field(store, labels, fields / f"{kind}-{preset}-full-seed{k}.ovaf", "full", preset, progress, seed=k)
+        m = evaluate_engine(QueryEngine(store, fp), store, queries)[0]
+        miou.append(float(m["mIoU"]))
+        acc.append(float(m["accuracy"]))
+        _log(f"{kind}/full seed {k}: mIoU {m['mIoU']:.1f} acc {m['accuracy']:.2f}", progress)
+    return {"seeds": list(range(seeds)), "mIoU": miou, "accuracy": acc,
+            "mIoU_mean": float(np.mean(miou)), "mIoU_std": float(np.std(miou)),
+            "accuracy_mean": float(np.mean(acc)), "accuracy_std": float(np.std(acc))}
+
+
 def markdown_table(report: dict[str, Any]) -> str:
     scenes = [s["scene"] for s in report["scenes"]]
     head = "| Method | " + " | ".join(f"{s} mIoU | {s} mPrec | {s} mRec | {s} Acc." for s in scenes) + " |"
@@ -139,6 +176,18 @@ def markdown_table(report: dict[str, Any]) -> str:
         rows.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
     lines = ["# ovaf benchmark", "", "mIoU / mPrec / mRec in percent, instruction accuracy 0..1 "
              "(best region > 50 % on an acceptable part). Default simulated-perception noise.", "", *rows, ""]
+    spread = [s for s in report["scenes"] if s.get("seeds")]
+    if spread:
+        lines += ["## Seed spread of the full field", "",
+                  "| scene | seeds | mIoU mean ± std | accuracy mean ± std | per seed mIoU | mean - fusion mIoU |",
+                  "|---|---:|---:|---:|---|---:|"]
+        for s in spread:
+            sd, fus = s["seeds"], s["methods"].get("fusion")
+            gap = f"{sd['mIoU_mean'] - fus['mIoU']:+.1f}" if fus else "-"
+            lines.append(f"| {s['scene']} | {len(sd['seeds'])} | {sd['mIoU_mean']:.1f} ± {sd['mIoU_std']:.1f} | "
+                         f"{sd['accuracy_mean']:.2f} ± {sd['accuracy_std']:.2f} | "
+                         f"{' / '.join(f'{v:.1f}' for v in sd['mIoU'])} | {gap} |")
+        lines.append("")
     for s in report["scenes"]:
         if s.get("noise_curve"):
             lines += [f"## Robustness ({s['scene']}): mIoU vs perception noise", "",
@@ -195,21 +244,25 @@ def plots(report: dict[str, Any], out: Path) -> list[Path]:
 
 def run_benchmark(out: str | Path, scenes: tuple[str, ...] = ("kitchen", "lab"), cache: str | Path | None = None,
                   preset: str = "default", quick: bool = False, progress: bool = True,
-                  run_scene_fn: Callable[..., dict] = run_scene) -> dict[str, Any]:
+                  run_scene_fn: Callable[..., dict] = run_scene, seeds: int = 1) -> dict[str, Any]:
     """Run everything, write benchmark.json / benchmark.md / PNGs into `out`; returns the report."""
+    if not 1 <= int(seeds) <= MAX_SEEDS:
+        raise OvafError(f"--seeds must be in 1..{MAX_SEEDS} (got {seeds})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache) if cache else None
     levels = QUICK_NOISE_LEVELS if quick else NOISE_LEVELS
-    report: dict[str, Any] = {"preset": preset, "quick": quick, "scenes": []}
+    report: dict[str, Any] = {"preset": preset, "quick": quick, "seeds": int(seeds), "scenes": []}
     for kind in scenes:
-        report["scenes"].append(run_scene_fn(kind, cache, preset, levels, progress))
+        report["scenes"].append(run_scene_fn(kind, cache, preset, levels, progress, seeds=int(seeds)))
     written = plots(report, out)
     for s in report["scenes"]:
         s.pop("_hist", None)
         ms = s["methods"]
         if "full" in ms and "fusion" in ms:
             s["full_minus_fusion_mIoU"] = ms["full"]["mIoU"] - ms["fusion"]["mIoU"]
+            if s.get("seeds"):
+                s["full_seed_mean_minus_fusion_mIoU"] = s["seeds"]["mIoU_mean"] - ms["fusion"]["mIoU"]
     report["plots"] = [p.name for p in written]
     write_json(out / "benchmark.json", report)
     with atomic_path(out / "benchmark.md") as tmp:
