@@ -170,3 +170,23 @@ def test_benchmark_rejects_bad_seed_count_before_writing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "--seeds" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not out.exists()
+
+
+def test_text_ceiling_names_the_part_the_instruction_is_nearest_to(gt_store):
+    from ovaf_app.eval.benchmark import text_ceiling
+    from ovaf_app.perception.labelset import LabelSet
+
+    enc = load_text_encoder(None)
+    texts = ["background", "pull the refrigerator handle", "turn the tap handle to get water", "feed the cat"]
+    info = [{"object": None, "part": None}, {"object": "refrigerator", "part": "handle"},
+            {"object": "tap", "part": "handle"}, {"object": "cat", "part": "bowl"}]  # no cat in the scene
+    ls = LabelSet(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), np.zeros(1, np.int32),
+                  np.zeros(1, np.float32), np.ones(1, np.float32), np.full(1, -1, np.int32), texts, enc.encode(texts),
+                  np.zeros((0, enc.dim), np.float32), meta={"aff_info": info, "text_encoder": None})
+    queries = [{"text": "pull the handle of the refrigerator", "targets": [1]},   # nearest: the fridge handle
+               {"text": "I want some water from the tap", "targets": [1]},        # nearest: the tap, not a target
+               {"text": "feed the cat", "targets": [1, 2]}]                       # absent objects do not compete
+    tc = text_ceiling(gt_store, ls, queries)
+    assert [r["names_target"] for r in tc["queries"]] == [True, False, True]
+    assert tc["queries"][1]["nearest"] == "tap/handle" and tc["queries"][2]["nearest"] != "cat/bowl"
+    assert tc["names_target"] == 2 and tc["n"] == 3

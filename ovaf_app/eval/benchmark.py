@@ -7,8 +7,11 @@ same QueryEngine and metrics. The query engine's segment prior (query/engine.py)
 field and the fusion baseline without it ("no_segment_prior", "fusion_no_segment_prior"; fusion without it
 is the baseline exactly as ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full
 field is also trained with seeds 1..seeds-1 and the spread is reported (one field's score moves by a few
-mIoU points from seed to seed on these 37-44 queries). Robustness: the full field and the fusion baseline
-against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder.
+mIoU points from seed to seed on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
+instructions the nearest label description (Sentence-BERT cosine over the scene's label texts) names a target
+part; for the others the affordance head prefers another part before any field or baseline is involved (the
+visual head's object names rescue a few: "the teal bottle").
+Robustness: the full field and the fusion baseline against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder.
 Scenes are the shared sample scenes (pipeline.ensure_sample_scene) and fields are cached in
 models/benchmark/<scene>-<preset>-<method>[-noise<x>].ovaf (or CACHE/scenes, CACHE/fields with --cache),
 so a rerun only evaluates.
@@ -122,6 +125,7 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
         if m == "full":
             hist_example = (results[0].query, results[0].scores, results[0].threshold)
         _log(f"{kind}/{m}: mIoU {metrics['mIoU']:.1f} acc {metrics['accuracy']:.2f}", progress)
+    out["text_ceiling"] = text_ceiling(store, labels, queries)
     if seeds > 1 and "full" in out["methods"]:
         out["seeds"] = seed_spread(store, labels, queries, fields, kind, preset, seeds, out["methods"]["full"], progress)
     curve = []
@@ -142,6 +146,31 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     out["noise_curve"] = curve
     out["_hist"] = hist_example
     return out
+
+
+def text_ceiling(store: SceneStore, labels, queries: list[dict]) -> dict[str, Any]:
+    """Per instruction: is its nearest label description among the scene's real parts one of its targets?
+
+    Only label texts naming an (object, part) of the ground truth compete: texts of absent objects (wrong names,
+    spurious boxes) land on few, scattered points and rarely take a selection.
+    """
+    from ..query.engine import load_text_encoder
+
+    info = labels.meta.get("aff_info") or []
+    named = [(i.get("object"), i.get("part")) for i in info]
+    parts = {int(p["id"]): (str(p["object"]), str(p["part"])) for p in store.gt_parts()}
+    present = [i for i, n in enumerate(named) if n in set(parts.values())]
+    rows = []
+    if present and queries:
+        emb = np.asarray(labels.aff_emb, np.float32)[present]
+        emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+        sims = load_text_encoder(labels.meta.get("text_encoder")).encode([q["text"] for q in queries]) @ emb.T
+        for q, row in zip(queries, sims):
+            best = present[int(np.argmax(row))]
+            wanted = {parts[t] for t in q.get("targets", []) if t in parts}
+            rows.append({"query": q["text"], "nearest": "/".join(map(str, named[best])),
+                         "cosine": float(row.max()), "names_target": named[best] in wanted})
+    return {"queries": rows, "names_target": sum(r["names_target"] for r in rows), "n": len(rows)}
 
 
 def seed_spread(store: SceneStore, labels, queries: list[dict], fields: Path, kind: str, preset: str, seeds: int,
@@ -187,6 +216,17 @@ def markdown_table(report: dict[str, Any]) -> str:
             lines.append(f"| {s['scene']} | {len(sd['seeds'])} | {sd['mIoU_mean']:.1f} ± {sd['mIoU_std']:.1f} | "
                          f"{sd['accuracy_mean']:.2f} ± {sd['accuracy_std']:.2f} | "
                          f"{' / '.join(f'{v:.1f}' for v in sd['mIoU'])} | {gap} |")
+        lines.append("")
+    ceil = [s for s in report["scenes"] if s.get("text_ceiling", {}).get("n")]
+    if ceil:
+        lines += ["## Text ceiling", "", "Instructions whose nearest label description among the scene's real parts "
+                  "(Sentence-BERT) names a target part. For the rest the affordance head prefers another part before "
+                  "any field is involved (the visual head rescues a few).", ""]
+        for s in ceil:
+            tc = s["text_ceiling"]
+            miss = [f"\"{r['query']}\" -> {r['nearest']}" for r in tc["queries"] if not r["names_target"]]
+            lines.append(f"- {s['scene']}: {tc['names_target']} / {tc['n']} ({tc['names_target'] / tc['n']:.2f})"
+                         + (f"; misses: {'; '.join(miss)}" if miss else ""))
         lines.append("")
     for s in report["scenes"]:
         if s.get("noise_curve"):
