@@ -10,11 +10,11 @@ field is also trained with seeds 1..seeds-1 and the spread is reported (one fiel
 mIoU points from seed to seed on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
 instructions the nearest label description (Sentence-BERT cosine over the scene's label texts) names a target
 part; for the others the affordance head prefers another part before any field or baseline is involved (the
-visual head's object names rescue a few: "the teal bottle").
-Robustness: the full field and the fusion baseline against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder.
-Scenes are the shared sample scenes (pipeline.ensure_sample_scene) and fields are cached in
-models/benchmark/<scene>-<preset>-<method>[-noise<x>].ovaf (or CACHE/scenes, CACHE/fields with --cache),
-so a rerun only evaluates.
+visual head's object names rescue a few: "the teal bottle"). Robustness: the full field and the fusion
+baseline against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG
+plots into the output folder. Scenes are the shared sample scenes (pipeline.ensure_sample_scene) and fields
+are cached in models/benchmark/<scene>-<preset>-<method>[-noise<x>|-seed<k>].ovaf (or CACHE/scenes,
+CACHE/fields with --cache), so a rerun only evaluates.
 """
 from __future__ import annotations
 
@@ -108,14 +108,18 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     out: dict[str, Any] = {"scene": kind, "points": len(store.cloud()), "queries": len(queries), "methods": {}}
     hist_example = None
 
+    fusions: dict[bool, Any] = {}  # object_only -> baseline cache (fusion and its no-prior ablation share one)
+
     def engine(m: str, smoothing: float | None = None):
         if m in VARIANTS:
             fp = ensure_field(store, labels, fields / f"{kind}-{preset}-{m}.ovaf", m, preset, progress)
             return QueryEngine(store, fp, smoothing=smoothing)
         if m in NO_PRIOR:
             return engine(NO_PRIOR[m], smoothing=0.0)
-        return QueryEngine.from_cache(store, fusion_cache(store, labels, object_only=(m == "object_level")),
-                                      smoothing=smoothing)
+        only = m == "object_level"
+        if only not in fusions:
+            fusions[only] = fusion_cache(store, labels, object_only=only)
+        return QueryEngine.from_cache(store, fusions[only], smoothing=smoothing)
 
     for m in methods:
         t0 = time.perf_counter()
@@ -159,7 +163,8 @@ def text_ceiling(store: SceneStore, labels, queries: list[dict]) -> dict[str, An
     info = labels.meta.get("aff_info") or []
     named = [(i.get("object"), i.get("part")) for i in info]
     parts = {int(p["id"]): (str(p["object"]), str(p["part"])) for p in store.gt_parts()}
-    present = [i for i, n in enumerate(named) if n in set(parts.values())]
+    real = set(parts.values())
+    present = [i for i, n in enumerate(named) if n in real]
     rows = []
     if present and queries:
         emb = np.asarray(labels.aff_emb, np.float32)[present]
