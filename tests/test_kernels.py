@@ -1,5 +1,5 @@
-"""Compiled field kernels against their tensor references: the folded token attention and the grouped InfoNCE.
-(The hash-grid kernels are checked in test_hashgrid.py.)"""
+"""Compiled kernels against their tensor references: the folded token attention, the grouped InfoNCE and the
+query's half-precision mat-vec. (The hash-grid kernels are checked in test_hashgrid.py.)"""
 from __future__ import annotations
 
 import pytest
@@ -110,3 +110,21 @@ def test_info_nce_kernel_equals_tensor_loss_and_gradients(symmetric, weighted, l
     gb = torch.autograd.grad(ref * 3.0, (cos, scale))
     for a, b in zip(ga, gb):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [32, 64, 48, 20, 3])  # vector paths (k a multiple of 8 / 16) and the portable one
+@pytest.mark.parametrize("m", [1, 2, 5])
+def test_half_matvec_kernel_equals_float_matmul(k, m):
+    kern = native.kernels()
+    if kern is None:
+        pytest.skip("compiled kernels unavailable")
+    g = torch.Generator().manual_seed(k * 10 + m)
+    coef = torch.nn.functional.normalize(torch.randn(40_003, k, generator=g), dim=1).half()  # odd n: ragged split
+    q = torch.randn(m, k, generator=g)
+    out = kern.half_matvec(coef, q)
+    assert out.shape == (40_003, m) and out.dtype == torch.float32
+    torch.testing.assert_close(out, coef.float() @ q.T, rtol=1e-5, atol=1e-5)
+    with pytest.raises(RuntimeError):
+        kern.half_matvec(coef.float(), q)            # float32 coefficients are refused, not misread
+    with pytest.raises(RuntimeError):
+        kern.half_matvec(coef, torch.randn(m, k + 1))

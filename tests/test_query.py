@@ -190,6 +190,24 @@ def test_engine_weights_and_single_head(oracle):
                                atol=1e-5)
 
 
+def test_engine_scores_equal_with_and_without_the_compiled_mat_vec(oracle):
+    store, cache, _ = oracle
+    fast = QueryEngine.from_cache(store, cache)
+    if fast._kernels is None:
+        pytest.skip("compiled kernels unavailable")
+    plain = QueryEngine.from_cache(store, cache)
+    plain._kernels = None                            # torch's float32 mat-vec / GEMM, the reference
+    texts = ["pull the handle of the refrigerator", "open the fridge door"]
+    for batch in (texts[:1], texts):                 # one and two queries take the kernel
+        a, ha, _ = fast.scores(batch)
+        b, hb, _ = plain.scores(batch)
+        np.testing.assert_allclose(a, b, atol=1e-5)
+        for h in hb:
+            np.testing.assert_allclose(ha[h], hb[h], atol=1e-5)
+    r, s = fast.run(texts[:1])[0], plain.run(texts[:1])[0]
+    np.testing.assert_array_equal(r.selected, s.selected)
+
+
 def test_engine_describe_point_and_bad_input(oracle, engine):
     store, cache, _ = oracle
     pid = store.gt_part_ids()

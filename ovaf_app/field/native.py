@@ -1,4 +1,5 @@
-"""The field's compiled CPU kernels (csrc/: hash grid, attention mixing, InfoNCE): build once, load, or fall back.
+"""Compiled CPU kernels (csrc/: hash grid, attention mixing, InfoNCE; the query's scoring pass): build once, load,
+or fall back.
 
 `kernels()` returns the loaded extension module, or None when it cannot be used (no C++ compiler, a
 failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid.py, attention.py,
@@ -17,7 +18,8 @@ import warnings
 from pathlib import Path
 from types import ModuleType
 
-SOURCES = [Path(__file__).with_name("csrc") / f for f in ("hashgrid.cpp", "attention.cpp", "losses.cpp")]
+SOURCES = [Path(__file__).with_name("csrc") / f for f in (
+    "hashgrid.cpp", "attention.cpp", "losses.cpp", "scores.cpp")]
 NAME = "ovaf_kernels"
 CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
 # Built on the machine that runs them, so tuned for its CPU (AVX2/AVX-512 loops); the portable flags are the

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError, OvafError
+from ..field import native
 from ..field.features import FeatureCache, HeadFeatures, features_path_for
 from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
@@ -38,6 +39,8 @@ HEAD_WEIGHTS = {"visual": 1.0, "affordance": 2.0}
 SEGMENT_ALPHA = 0.8  # fusion baseline, kitchen / lab: 0.7-0.9 all help (+15-25 mIoU); 0.8 best on both
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
+KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM is faster for more
+#                            (200k points, 8 queries: 16 vs 7 ms: the kernel sums each row's lanes per query)
 MAX_REGIONS = 10  # regions (each with a grasp target) kept per query, best first
 DEFAULT_TEXT_ENCODER = "all-MiniLM-L6-v2"
 _ENCODERS: dict[str, Any] = {}
@@ -197,8 +200,12 @@ class QueryEngine:
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = vocab.load_knowledge()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
-        # Small caches also keep float32 coefficients: single-threaded sgemv reads them at memory speed,
-        # while the half-precision mat-vec is bound by conversion (~3.5 GB/s); large ones stay half only.
+        # One or two instructions go through the compiled half-precision mat-vec (field/csrc/scores.cpp), which
+        # reads the coefficients at memory speed (200k points: 1.3 vs 7.3 ms for torch's float32 sgemv). Batches
+        # and machines without it use torch; small caches keep float32 copies for that, since torch's half
+        # mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.
+        self._kernels = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) \
+            else None
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
@@ -223,6 +230,8 @@ class QueryEngine:
                                               f"gives {qt.shape[1]}: field and encoder do not match")
         qt = qt / qt.norm(dim=1, keepdim=True).clamp_min(1e-12)
         qk = hf.basis.T @ qt.T                   # (k, m)
+        if self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
+            return self._kernels.half_matvec(hf.coef, qk.T.contiguous())
         coef = self._coef_f32.get(head)
         if coef is None:
             coef, qk = hf.coef, qk.half()

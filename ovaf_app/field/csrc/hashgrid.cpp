@@ -407,6 +407,9 @@ std::vector<at::Tensor> attention_backward(at::Tensor gU, at::Tensor t0, at::Ten
 std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double scale, at::Tensor weights,
                                          bool symmetric);
 
+// scores.cpp
+at::Tensor half_matvec(at::Tensor coef, at::Tensor queries);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("info_nce_forward", &info_nce_forward, "grouped InfoNCE with its gradients (CPU)");
   m.def("attention_forward", &attention_forward, "centre-query token attention mixing, forward (CPU)");
@@ -414,4 +417,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("encode_forward", &encode_forward, "hash-grid encoding, forward (CPU)");
   m.def("encode_backward", &encode_backward, "hash-grid encoding, table gradient (CPU)");
   m.def("sparse_adam_", &sparse_adam_, "fused lazy Adam on unique rows (CPU)");
+  m.def("half_matvec", &half_matvec, "float16 coefficients times float32 queries, (n, m) float32 (CPU)");
 }
