@@ -14,13 +14,14 @@ from conftest import rrd_contents
 from ovaf_app.cli import main as cli_main
 from ovaf_app.errors import InputError, OvafError
 from ovaf_app.eval.oracle import make_scene, oracle_cache
+from ovaf_app.field import native
 from ovaf_app.field.features import features_path_for
 from ovaf_app.query import export
 from ovaf_app.query.engine import QueryEngine, load_text_encoder
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.regions import find_regions
 from ovaf_app.query.result import Region
-from ovaf_app.query.threshold import auto_threshold, select
+from ovaf_app.query.threshold import auto_threshold, histogram, select
 from ovaf_app.scene.ply import read_ply
 from ovaf_app.scene.store import SceneStore
 
@@ -92,6 +93,25 @@ def test_threshold_without_peak_falls_back_to_quantile():
     assert sel.mode == "fallback"
     assert sel.threshold == pytest.approx(np.quantile(s, 0.99), abs=1e-4)
     assert 0.005 < len(sel.indices) / len(s) < 0.015
+
+
+def test_histogram_kernel_equals_numpy_bincount():
+    if native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    rng = np.random.default_rng(3)
+    base = rng.normal(0.3, 0.1, 100_003).astype(np.float32)
+    holes = base.copy()
+    holes[::97] = np.nan
+    holes[5], holes[6] = np.inf, -np.inf
+    cases = [base, holes, np.full(50, 0.25, np.float32), np.full(9, np.nan, np.float32), np.zeros(0, np.float32),
+             np.array([0.1, 0.1, 0.9, 0.9], np.float32), rng.random(777).astype(np.float32) * 1e-7]
+    for s in cases:
+        for bins in (128, 7):
+            c_fast, e_fast = histogram(s, bins)
+            c_ref, e_ref = histogram(s, bins, use_native=False)
+            np.testing.assert_array_equal(c_fast, c_ref)
+            np.testing.assert_allclose(e_fast, e_ref, rtol=0, atol=1e-7)
+    assert histogram(base, 128)[0].sum() == base.size
 
 
 def test_threshold_constant_nan_and_empty_scores_never_crash():

@@ -25,6 +25,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+
+from ..field import native
 
 
 @dataclass
@@ -55,11 +58,21 @@ def _gauss_kernel(sigma: float) -> np.ndarray:
     return k / k.sum()
 
 
-def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """(counts, bin edges) of the finite scores; a fast bincount instead of np.histogram.
+def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0,
+              use_native: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(counts, bin edges) of the finite scores over their range.
 
-    With range_quantile > 0 the bins span [that quantile, max] and lower scores are left out."""
+    The compiled kernel (field/csrc/scores.cpp) when available; this bincount (faster than np.histogram) is
+    its reference and the path without it. With range_quantile > 0 the bins span [that quantile, max] and
+    lower scores are left out (numpy only)."""
     s = np.asarray(scores, np.float32)
+    kern = native.kernels() if use_native and range_quantile <= 0 and s.ndim == 1 else None
+    if kern is not None:
+        counts, lo_hi = kern.score_histogram(torch.from_numpy(np.ascontiguousarray(s)), int(bins))
+        lo, hi = (float(v) for v in lo_hi)
+        if not lo <= hi:
+            return np.zeros(bins, np.int64), np.linspace(0.0, 1.0, bins + 1)
+        return counts.numpy(), np.linspace(lo, hi if hi > lo else lo + 1e-6, bins + 1)
     lo, hi = float(s.min(initial=np.inf)), float(s.max(initial=-np.inf))
     if not (np.isfinite(lo) and np.isfinite(hi)):  # NaN / inf present (min/max propagate NaN): drop them
         s = s[np.isfinite(s)]

@@ -10,8 +10,10 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #if defined(__AVX512F__) || defined(__F16C__)
@@ -56,19 +58,55 @@ inline Vec fma(Vec a, Vec b, Vec c) { return _mm256_fmadd_ps(a, b, c); }
 #endif
 
 #ifdef OVAF_VEC
+// One row's dot product with query q (k = NC * L), from the row's converted registers.
+template <int NC>
+inline Vec row_products(const Vec* x, const float* __restrict__ q) {
+  Vec acc = mul(x[0], load(q));
+  for (int c = 1; c < NC; ++c) acc = fma(x[c], load(q + c * L), acc);
+  return acc;
+}
+
+#if defined(__AVX512F__)
+// The 16 lane sums of v[0..15] as one vector (lane r = sum of v[r]): a transpose-and-add tree, 45 shuffles
+// and adds for 16 rows instead of 16 separate horizontal sums (~8 each), which bounded the 2M-point pass.
+inline __m512 sum16(const __m512* v) {
+  __m512 u[4];
+  for (int g = 0; g < 4; ++g) {
+    const __m512* w = v + 4 * g;  // per 128-bit lane: partial sums of w[0], w[1] (t0) and w[2], w[3] (t1)
+    const __m512 t0 = _mm512_add_ps(_mm512_unpacklo_ps(w[0], w[1]), _mm512_unpackhi_ps(w[0], w[1]));
+    const __m512 t1 = _mm512_add_ps(_mm512_unpacklo_ps(w[2], w[3]), _mm512_unpackhi_ps(w[2], w[3]));
+    const __m512d a = _mm512_castps_pd(t0), b = _mm512_castps_pd(t1);
+    u[g] = _mm512_add_ps(_mm512_castpd_ps(_mm512_unpacklo_pd(a, b)), _mm512_castpd_ps(_mm512_unpackhi_pd(a, b)));
+  }  // u[g]: every 128-bit lane holds that lane's sums of w[0..3]
+  const __m512 w0 = _mm512_add_ps(_mm512_shuffle_f32x4(u[0], u[1], 0x88), _mm512_shuffle_f32x4(u[0], u[1], 0xDD));
+  const __m512 w1 = _mm512_add_ps(_mm512_shuffle_f32x4(u[2], u[3], 0x88), _mm512_shuffle_f32x4(u[2], u[3], 0xDD));
+  return _mm512_add_ps(_mm512_shuffle_f32x4(w0, w1, 0x88), _mm512_shuffle_f32x4(w0, w1, 0xDD));
+}
+#endif
+
 // Rows [a, b) with k = NC * L: each row is loaded and converted once (NC registers) for all m queries.
 template <int NC>
 void rows_vec(const uint16_t* __restrict__ C, const float* __restrict__ Q, float* __restrict__ O, int64_t a,
               int64_t b, int64_t m) {
   constexpr int64_t k = NC * L;
-  for (int64_t i = a; i < b; ++i) {
+  int64_t i = a;
+#if defined(__AVX512F__)
+  if (m == 1) {  // the interactive case: blocks of 16 rows, one tree sum per block
+    for (; i + 16 <= b; i += 16) {
+      __m512 acc[16];
+      for (int r = 0; r < 16; ++r) {
+        Vec x[NC];
+        for (int c = 0; c < NC; ++c) x[c] = load_half(C + (i + r) * k + c * L);
+        acc[r] = row_products<NC>(x, Q);
+      }
+      _mm512_storeu_ps(O + i, sum16(acc));
+    }
+  }
+#endif
+  for (; i < b; ++i) {
     Vec x[NC];
     for (int c = 0; c < NC; ++c) x[c] = load_half(C + i * k + c * L);
-    for (int64_t j = 0; j < m; ++j) {
-      Vec acc = mul(x[0], load(Q + j * k));
-      for (int c = 1; c < NC; ++c) acc = fma(x[c], load(Q + j * k + c * L), acc);
-      O[i * m + j] = hsum(acc);
-    }
+    for (int64_t j = 0; j < m; ++j) O[i * m + j] = hsum(row_products<NC>(x, Q + j * k));
   }
 }
 #endif
@@ -110,4 +148,83 @@ at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
   float* O = out.data_ptr<float>();
   at::parallel_for(0, n, 32768, [&](int64_t a, int64_t b) { matvec_rows(C, Q, O, a, b, k, m); });
   return out;
+}
+
+// Histogram of the finite scores over [min, max] of the finite scores, `bins` equal bins, with the index
+// arithmetic of query/threshold.py's numpy reference (float32 (s - lo) * float32(bins / (hi - lo)), truncated,
+// the maximum in the last bin), so both give the same counts. Two passes over the scores and no temporaries:
+// numpy's version makes four (N,) arrays (~13 ms for 2M points against ~3 ms here).
+// -> {counts (bins,) int64, lo_hi (2,) float64}; no finite score: zero counts and lo > hi.
+std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins) {
+  TORCH_CHECK(scores.device().is_cpu() && scores.scalar_type() == at::kFloat && scores.dim() == 1 &&
+                  scores.is_contiguous(), "score_histogram: scores must be a contiguous CPU float32 vector");
+  TORCH_CHECK(bins > 0, "score_histogram: bins must be positive");
+  const float* s = scores.data_ptr<float>();
+  const int64_t n = scores.numel();
+  // v - v is 0 for finite v and NaN for NaN / inf: a finiteness test that vectorises.
+  float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+  int64_t i0 = 0;
+#if defined(__AVX512F__)
+  __m512 vlo = _mm512_set1_ps(lo), vhi = _mm512_set1_ps(hi);
+  for (; i0 + 16 <= n; i0 += 16) {
+    const __m512 v = _mm512_loadu_ps(s + i0);
+    const __mmask16 ok = _mm512_cmp_ps_mask(_mm512_sub_ps(v, v), _mm512_setzero_ps(), _CMP_EQ_OQ);
+    vlo = _mm512_mask_min_ps(vlo, ok, vlo, v);
+    vhi = _mm512_mask_max_ps(vhi, ok, vhi, v);
+  }
+  lo = _mm512_reduce_min_ps(vlo);
+  hi = _mm512_reduce_max_ps(vhi);
+#endif
+  for (int64_t i = i0; i < n; ++i) {
+    const float v = s[i];
+    const bool ok = (v - v) == 0.0f;
+    lo = ok && v < lo ? v : lo;
+    hi = ok && v > hi ? v : hi;
+  }
+  at::Tensor counts = at::zeros({bins}, at::kLong);
+  at::Tensor range = at::empty({2}, at::kDouble);
+  range.data_ptr<double>()[0] = lo;
+  range.data_ptr<double>()[1] = hi;
+  if (!(lo <= hi)) return {counts, range};
+  const double top = hi <= lo ? static_cast<double>(lo) + 1e-6 : static_cast<double>(hi);
+  const float scale = static_cast<float>(static_cast<double>(bins) / (top - static_cast<double>(lo)));
+  // Four interleaved sub-histograms: scores cluster, so consecutive points often hit the same bin, and one
+  // counter array would serialise on that store-to-load dependency. Bin `bins` collects non-finite scores.
+  const int64_t last = bins - 1, stride = bins + 1;
+  std::vector<int64_t> sub(4 * stride, 0);
+  int64_t* h = sub.data();
+  auto bin = [&](float v) -> int64_t {
+    if (!((v - v) == 0.0f)) return bins;
+    const int64_t b = static_cast<int64_t>(static_cast<int32_t>((v - lo) * scale));
+    return b < last ? b : last;
+  };
+  int64_t i = 0;
+#if defined(__AVX512F__)
+  const __m512 vlo0 = _mm512_set1_ps(lo), vscale = _mm512_set1_ps(scale);
+  const __m512i vlast = _mm512_set1_epi32(static_cast<int32_t>(last)), vbad = _mm512_set1_epi32(static_cast<int32_t>(bins));
+  alignas(64) int32_t idx[16];
+  for (; i + 16 <= n; i += 16) {  // 16 bin indices at once, then the (scalar) increments
+    const __m512 v = _mm512_loadu_ps(s + i);
+    const __mmask16 ok = _mm512_cmp_ps_mask(_mm512_sub_ps(v, v), _mm512_setzero_ps(), _CMP_EQ_OQ);
+    __m512i b = _mm512_cvttps_epi32(_mm512_mul_ps(_mm512_sub_ps(v, vlo0), vscale));
+    b = _mm512_mask_blend_epi32(ok, vbad, _mm512_min_epi32(b, vlast));
+    _mm512_store_si512(reinterpret_cast<__m512i*>(idx), b);
+    for (int r = 0; r < 16; r += 4) {
+      ++h[idx[r]];
+      ++h[stride + idx[r + 1]];
+      ++h[2 * stride + idx[r + 2]];
+      ++h[3 * stride + idx[r + 3]];
+    }
+  }
+#endif
+  for (; i + 4 <= n; i += 4) {
+    ++h[bin(s[i])];
+    ++h[stride + bin(s[i + 1])];
+    ++h[2 * stride + bin(s[i + 2])];
+    ++h[3 * stride + bin(s[i + 3])];
+  }
+  for (; i < n; ++i) ++h[bin(s[i])];
+  int64_t* c = counts.data_ptr<int64_t>();
+  for (int64_t j = 0; j < bins; ++j) c[j] = h[j] + h[stride + j] + h[2 * stride + j] + h[3 * stride + j];
+  return {counts, range};
 }
