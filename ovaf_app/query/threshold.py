@@ -68,7 +68,7 @@ def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0,
     s = np.asarray(scores, np.float32)
     kern = native.kernels() if use_native and range_quantile <= 0 and s.ndim == 1 else None
     if kern is not None:
-        counts, lo_hi = kern.score_histogram(torch.from_numpy(np.ascontiguousarray(s)), int(bins))
+        counts, lo_hi = kern.score_histogram(torch.from_numpy(np.require(s, requirements="CW")), int(bins))
         lo, hi = (float(v) for v in lo_hi)
         if not lo <= hi:
             return np.zeros(bins, np.int64), np.linspace(0.0, 1.0, bins + 1)
