@@ -201,11 +201,11 @@ class QueryEngine:
         self.knowledge = vocab.load_knowledge()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
         # One or two instructions go through the compiled half-precision mat-vec (field/csrc/scores.cpp), which
-        # reads the coefficients at memory speed (200k points: 1.3 vs 7.3 ms for torch's float32 sgemv). Batches
-        # and machines without it use torch; small caches keep float32 copies for that, since torch's half
-        # mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.
-        self._kernels = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) \
-            else None
+        # reads the coefficients at memory speed (200k points, both heads: 1.3 vs 7.3 ms for torch's float32
+        # sgemv). Batches, and builds without it or without F16C, use torch; small caches keep float32 copies
+        # for that, as torch's half mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.
+        kern = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) else None
+        self._kernels = kern if kern is not None and kern.half_matvec_vectorised() else None
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None

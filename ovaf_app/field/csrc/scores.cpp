@@ -135,6 +135,16 @@ void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, fl
 
 }  // namespace
 
+// Whether this build converts in vector registers (F16C / AVX-512). The portable build converts element by
+// element and is slower than torch's float32 sgemv, so callers should not prefer it.
+bool half_matvec_vectorised() {
+#ifdef OVAF_VEC
+  return true;
+#else
+  return false;
+#endif
+}
+
 // coef: (n, k) float16, contiguous; queries: (m, k) float32. -> (n, m) float32 cosines C Q^T.
 at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
   TORCH_CHECK(coef.device().is_cpu() && coef.scalar_type() == at::kHalf && coef.dim() == 2 && coef.is_contiguous(),
