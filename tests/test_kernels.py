@@ -121,6 +121,7 @@ def test_half_matvec_kernel_equals_float_matmul(k, m):
     g = torch.Generator().manual_seed(k * 10 + m)
     coef = torch.nn.functional.normalize(torch.randn(40_003, k, generator=g), dim=1).half()  # odd n: ragged split
     q = torch.randn(m, k, generator=g)
+    assert kern.half_matvec_vectorised(k) == (k in (32, 64, 48) and kern.half_matvec_vectorised(32))
     out = kern.half_matvec(coef, q)
     assert out.shape == (40_003, m) and out.dtype == torch.float32
     torch.testing.assert_close(out, coef.float() @ q.T, rtol=1e-5, atol=1e-5)

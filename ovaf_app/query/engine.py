@@ -205,7 +205,8 @@ class QueryEngine:
         # sgemv). Batches, and builds without it or without F16C, use torch; small caches keep float32 copies
         # for that, as torch's half mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.
         kern = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) else None
-        self._kernels = kern if kern is not None and kern.half_matvec_vectorised() else None
+        fast = kern is not None and all(kern.half_matvec_vectorised(hf.coef.shape[1]) for hf in cache.heads.values())
+        self._kernels = kern if fast else None
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None

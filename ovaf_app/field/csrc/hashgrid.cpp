@@ -409,7 +409,7 @@ std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double 
 
 // scores.cpp
 at::Tensor half_matvec(at::Tensor coef, at::Tensor queries);
-bool half_matvec_vectorised();
+bool half_matvec_vectorised(int64_t k);
 std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -420,6 +420,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("encode_backward", &encode_backward, "hash-grid encoding, table gradient (CPU)");
   m.def("sparse_adam_", &sparse_adam_, "fused lazy Adam on unique rows (CPU)");
   m.def("half_matvec", &half_matvec, "float16 coefficients times float32 queries, (n, m) float32 (CPU)");
-  m.def("half_matvec_vectorised", &half_matvec_vectorised, "whether half_matvec converts in vector registers");
+  m.def("half_matvec_vectorised", &half_matvec_vectorised, "whether half_matvec has a vector path for rows of k coefficients");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
 }

@@ -1,12 +1,12 @@
-// CPU kernel of the query's scoring pass (ovaf_app/query/engine.py: QueryEngine._torch_scores is the reference).
+// CPU kernels of a query: the scoring pass (the torch path of ovaf_app/query/engine.py QueryEngine._head_scores is
+// its reference) and the threshold's score histogram (query/threshold.py's numpy bincount is its reference).
 //
 // A head's half-precision coefficient matrix C (n, k) times m query vectors Q (m, k) already projected onto the
 // head's basis: the cosines C Q^T (n, m). The pass is bound by reading C: torch's half-precision mat-vec
 // converts elements at ~3.5 GB/s on one core, while F16C / AVX-512 conversion in registers keeps up with
-// memory, so the float32 copy of the coefficients the torch path reads fast is not needed either. Each row is
-// loaded and converted once for all m queries; dot products accumulate in float32 (vector lanes, then a
-// horizontal sum). The portable path (no F16C, or k not a multiple of the vector width) gives the same values
-// up to float rounding.
+// memory. Each row is loaded and converted once for all m queries; dot products accumulate in float32 (vector
+// lanes, then a horizontal sum). The portable path (no F16C, or k not 1, 2, 3, 4, 6 or 8 vector widths) gives
+// the same values up to float rounding, but slowly (see half_matvec_vectorised).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
@@ -42,7 +42,9 @@ inline float half_to_float(uint16_t bits) {
 #if defined(__AVX512F__)
 using Vec = __m512;
 constexpr int64_t L = 16;
-inline Vec load_half(const uint16_t* p) { return _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p))); }
+inline Vec load_half(const uint16_t* p) {
+  return _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)));
+}
 inline Vec load(const float* p) { return _mm512_loadu_ps(p); }
 inline Vec mul(Vec a, Vec b) { return _mm512_mul_ps(a, b); }
 inline Vec fma(Vec a, Vec b, Vec c) { return _mm512_fmadd_ps(a, b, c); }
@@ -50,7 +52,9 @@ inline Vec fma(Vec a, Vec b, Vec c) { return _mm512_fmadd_ps(a, b, c); }
 #elif defined(__F16C__) && defined(__AVX2__) && defined(__FMA__)
 using Vec = __m256;
 constexpr int64_t L = 8;
-inline Vec load_half(const uint16_t* p) { return _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))); }
+inline Vec load_half(const uint16_t* p) {
+  return _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+}
 inline Vec load(const float* p) { return _mm256_loadu_ps(p); }
 inline Vec mul(Vec a, Vec b) { return _mm256_mul_ps(a, b); }
 inline Vec fma(Vec a, Vec b, Vec c) { return _mm256_fmadd_ps(a, b, c); }
@@ -111,6 +115,13 @@ void rows_vec(const uint16_t* __restrict__ C, const float* __restrict__ Q, float
 }
 #endif
 
+#ifdef OVAF_VEC
+bool vector_width_ok(int64_t k) {
+  const int64_t nc = k % L == 0 ? k / L : 0;
+  return nc == 1 || nc == 2 || nc == 3 || nc == 4 || nc == 6 || nc == 8;
+}
+#endif
+
 // O[i, j] = C[i, :] . Q[j, :] for rows [a, b).
 void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, float* __restrict__ O, int64_t a,
                  int64_t b, int64_t k, int64_t m) {
@@ -135,12 +146,14 @@ void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, fl
 
 }  // namespace
 
-// Whether this build converts in vector registers (F16C / AVX-512). The portable build converts element by
-// element and is slower than torch's float32 sgemv, so callers should not prefer it.
-bool half_matvec_vectorised() {
+// Whether rows of k coefficients take a vector path (F16C / AVX-512 conversion in registers; k = 1, 2, 3, 4, 6
+// or 8 vector widths). Otherwise each element is converted alone, which is slower than torch's float32 sgemv,
+// so callers should not prefer the kernel.
+bool half_matvec_vectorised(int64_t k) {
 #ifdef OVAF_VEC
-  return true;
+  return vector_width_ok(k);
 #else
+  (void)k;
   return false;
 #endif
 }
