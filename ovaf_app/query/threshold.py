@@ -69,24 +69,26 @@ def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0,
     kern = native.kernels() if use_native and range_quantile <= 0 and s.ndim == 1 else None
     if kern is not None:
         counts, lo_hi = kern.score_histogram(torch.from_numpy(np.require(s, requirements="CW")), int(bins))
-        lo, hi = (float(v) for v in lo_hi)
-        if not lo <= hi:
-            return np.zeros(bins, np.int64), np.linspace(0.0, 1.0, bins + 1)
-        return counts.numpy(), np.linspace(lo, hi if hi > lo else lo + 1e-6, bins + 1)
-    lo, hi = float(s.min(initial=np.inf)), float(s.max(initial=-np.inf))
-    if not (np.isfinite(lo) and np.isfinite(hi)):  # NaN / inf present (min/max propagate NaN): drop them
-        s = s[np.isfinite(s)]
+        lo, hi = (float(v) for v in lo_hi)                # lo > hi: no finite score
+    else:
         lo, hi = float(s.min(initial=np.inf)), float(s.max(initial=-np.inf))
-    if s.size == 0:
+        if not (np.isfinite(lo) and np.isfinite(hi)):  # NaN / inf present (min/max propagate NaN): drop them
+            s = s[np.isfinite(s)]
+            lo, hi = float(s.min(initial=np.inf)), float(s.max(initial=-np.inf))
+        if s.size and range_quantile > 0:
+            lo = float(np.quantile(s, range_quantile))
+            s = s[s >= lo]
+    if not lo <= hi:
         return np.zeros(bins, np.int64), np.linspace(0.0, 1.0, bins + 1)
-    if range_quantile > 0:
-        lo = float(np.quantile(s, range_quantile))
-        s = s[s >= lo]
     if hi <= lo:
         hi = lo + 1e-6
-    idx = ((s - np.float32(lo)) * np.float32(bins / (hi - lo))).astype(np.int32)
-    np.minimum(idx, bins - 1, out=idx)
-    return np.bincount(idx, minlength=bins), np.linspace(lo, hi, bins + 1)
+    if kern is None:
+        idx = ((s - np.float32(lo)) * np.float32(bins / (hi - lo))).astype(np.int32)
+        np.minimum(idx, bins - 1, out=idx)
+        counts = np.bincount(idx, minlength=bins)
+    else:
+        counts = counts.numpy()
+    return counts, np.linspace(lo, hi, bins + 1)
 
 
 def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tuple[float, str]:

@@ -14,6 +14,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #if defined(__AVX512F__) || defined(__F16C__)
@@ -115,26 +116,32 @@ void rows_vec(const uint16_t* __restrict__ C, const float* __restrict__ Q, float
 }
 #endif
 
+// Calls f(std::integral_constant<int, NC>) for the row widths k = NC * L that have a vector path (the one list
+// of them) and says whether it did.
+template <class F>
+bool with_vector_width(int64_t k, F&& f) {
 #ifdef OVAF_VEC
-bool vector_width_ok(int64_t k) {
-  const int64_t nc = k % L == 0 ? k / L : 0;
-  return nc == 1 || nc == 2 || nc == 3 || nc == 4 || nc == 6 || nc == 8;
-}
+  switch (k % L == 0 ? k / L : 0) {
+    case 1: f(std::integral_constant<int, 1>{}); return true;
+    case 2: f(std::integral_constant<int, 2>{}); return true;
+    case 3: f(std::integral_constant<int, 3>{}); return true;
+    case 4: f(std::integral_constant<int, 4>{}); return true;
+    case 6: f(std::integral_constant<int, 6>{}); return true;
+    case 8: f(std::integral_constant<int, 8>{}); return true;
+    default: return false;
+  }
+#else
+  (void)k;
+  (void)f;
+  return false;
 #endif
+}
 
 // O[i, j] = C[i, :] . Q[j, :] for rows [a, b).
 void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, float* __restrict__ O, int64_t a,
                  int64_t b, int64_t k, int64_t m) {
 #ifdef OVAF_VEC
-  switch (k % L == 0 ? k / L : 0) {
-    case 1: return rows_vec<1>(C, Q, O, a, b, m);
-    case 2: return rows_vec<2>(C, Q, O, a, b, m);
-    case 3: return rows_vec<3>(C, Q, O, a, b, m);
-    case 4: return rows_vec<4>(C, Q, O, a, b, m);
-    case 6: return rows_vec<6>(C, Q, O, a, b, m);
-    case 8: return rows_vec<8>(C, Q, O, a, b, m);
-    default: break;
-  }
+  if (with_vector_width(k, [&](auto nc) { rows_vec<decltype(nc)::value>(C, Q, O, a, b, m); })) return;
 #endif
   for (int64_t i = a; i < b; ++i)  // other k, or no F16C: the portable path
     for (int64_t j = 0; j < m; ++j) {
@@ -150,12 +157,7 @@ void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, fl
 // or 8 vector widths). Otherwise each element is converted alone, which is slower than torch's float32 sgemv,
 // so callers should not prefer the kernel.
 bool half_matvec_vectorised(int64_t k) {
-#ifdef OVAF_VEC
-  return vector_width_ok(k);
-#else
-  (void)k;
-  return false;
-#endif
+  return with_vector_width(k, [](auto) {});
 }
 
 // coef: (n, k) float16, contiguous; queries: (m, k) float32. -> (n, m) float32 cosines C Q^T.
