@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml packaging/constraints.txt packaging/apt-packages.txt
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q "$(TORCH)"
 	$(VPY) -m pip install -q -c packaging/constraints.txt -e ".[dev]"
-	$(VPY) -m ovaf_app.field.native || echo "(continuing with the pure-torch hash grid)"
+	$(VPY) -m ovaf_app.native || echo "(continuing with the reference paths: torch, scipy)"
 	touch $(STAMP)
 
 demo: setup

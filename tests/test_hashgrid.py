@@ -7,7 +7,7 @@ import shutil
 import pytest
 import torch
 
-from ovaf_app.field import native
+from ovaf_app import native
 from ovaf_app.field.hashgrid import HashGrid, SparseRowAdam, level_resolutions, reference_encode
 
 

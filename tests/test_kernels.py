@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ovaf_app.field import native
+from ovaf_app import native
 from ovaf_app.field.attention import TokenAttention
 from ovaf_app.field.losses import info_nce_from_cosines, info_nce_torch
 

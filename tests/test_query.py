@@ -14,7 +14,7 @@ from conftest import rrd_contents
 from ovaf_app.cli import main as cli_main
 from ovaf_app.errors import InputError, OvafError
 from ovaf_app.eval.oracle import make_scene, oracle_cache
-from ovaf_app.field import native
+from ovaf_app import native
 from ovaf_app.field.features import features_path_for
 from ovaf_app.query import export
 from ovaf_app.query.engine import QueryEngine, load_text_encoder

@@ -99,6 +99,36 @@ def test_zero_normals_do_not_cut_and_tiny_inputs_work():
     assert compute_segments(xyz[:1], xyz[:1], np.zeros((1, 3), np.uint8), VOXEL).tolist() == [0]
 
 
+def _clutter(n: int = 6000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noisy planes and scattered points: mixed normals (some unknown), colours near the tolerance, gaps."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(0, 0.6, (n, 3))
+    xyz[: n // 2, 2] = 0.3 + rng.normal(0, 0.002, n // 2)                # a plane ...
+    xyz[n // 2: 3 * n // 4, 0] = 0.1 + rng.normal(0, 0.002, n // 4)      # ... and one across it
+    nrm = rng.normal(0, 1, (n, 3))
+    nrm[: n // 2] = [0, 0, 1] + rng.normal(0, 0.15, (n // 2, 3))
+    nrm[rng.random(n) < 0.1] = 0                                         # unknown normals
+    rgb = np.clip(120 + rng.normal(0, 9, (n, 3)), 0, 255).astype(np.uint8)
+    return xyz, nrm.astype(np.float32), rgb
+
+
+@pytest.mark.parametrize("cfg", [SegmentConfig(), SegmentConfig(k=3, max_edge_voxels=3.0),
+                                 SegmentConfig(k=24, normal_deg=40.0, color_tol=0.1, max_extent=0.1)])
+def test_segment_kernel_gives_the_reference_labels(cfg):
+    from ovaf_app import native
+
+    if native.kernels() is None or not hasattr(native.kernels(), "segment_components"):
+        pytest.skip("compiled kernels unavailable")
+    clouds = [door_with_handle()[:3], _clutter(), _clutter(3000, seed=1)]
+    xyz, nrm, rgb = _clutter(2000, seed=2)
+    clouds.append((xyz + [1500.0, -20.0, 3.0], nrm, rgb))                 # far from the origin
+    for xyz, nrm, rgb in clouds:
+        ref = compute_segments(xyz, nrm, rgb, VOXEL, cfg, use_native=False)
+        got = compute_segments(xyz, nrm, rgb, VOXEL, cfg)
+        assert 1 < ref.max() + 1 < len(xyz)                              # not trivially one or all segments
+        np.testing.assert_array_equal(got, ref)
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     store = SceneStore(make_scene(tmp_path_factory.mktemp("seg") / "scene"))

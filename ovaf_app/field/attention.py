@@ -8,8 +8,8 @@ every product with a weight matrix a dense matmul over all points:
           per-head constant, which the softmax drops), so R = t_0 @ M + b, one (N, D) x (D, H D) matmul;
   values  sum_j a_hj v_hj = Wv_h U_h + bv_h with U_h = sum_j a_hj t_j (the weights sum to one), so the
           output projection of all heads is one (N, H D) x (H D, D) matmul with Wo and Wv folded.
-What remains (tokens, scores, softmax, U) runs in a compiled kernel on CPU (field/native.py,
-csrc/attention.cpp) and as tensor code elsewhere. Tests check both against `forward`.
+What remains (tokens, scores, softmax, U) runs in a compiled kernel on CPU (ovaf_app/native,
+native/csrc/attention.cpp) and as tensor code elsewhere. Tests check both against `forward`.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import math
 import torch
 from torch import nn
 
-from . import native
+from .. import native
 
 
 class TokenAttention(nn.Module):

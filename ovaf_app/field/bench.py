@@ -4,7 +4,7 @@ Keys: hashgrid_train_points_per_s (forward + backward + optimiser step of the de
 a synthetic room-sized labelset, median of repeats), hashgrid_train_points_per_s_1thread (same with one
 intra-op thread), hashgrid_train_points_per_cpu_s_1thread (per process-CPU second: robust to other load on
 a shared machine), cpu_load_1min (the load the figures were measured under), field_kernels ("compiled" or
-"torch": which implementation ran, see field/native.py), train_seconds_kitchen (default training of the sample kitchen until within 2 mIoU points
+"torch": which implementation ran, see ovaf_app/native), train_seconds_kitchen (default training of the sample kitchen until within 2 mIoU points
 of its final quality), kitchen_final_miou, peak_rss_mb_pipeline, and field_curve_png (mIoU vs seconds).
 Stages that do not exist yet in this build report a *_skipped key instead.
 """
@@ -144,7 +144,7 @@ def run(quick: bool = False) -> dict:
     reps = 3 if quick else 25  # steps are ~40 ms: a longer median costs nothing and steadies the figure
     wall, _ = train_throughput(cfg, repeats=reps)
     wall1, cpu1 = train_throughput(cfg, repeats=reps, threads=1)
-    from . import native
+    from .. import native
 
     res: dict = {"hashgrid_train_points_per_s": round(wall), "hashgrid_train_points_per_s_1thread": round(wall1),
                  "hashgrid_train_points_per_cpu_s_1thread": round(cpu1), "cpu_load_1min": round(_load(), 2),

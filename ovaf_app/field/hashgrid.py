@@ -11,7 +11,7 @@ features of the nearest box point and no gradient with respect to position. A po
 face uses the last cell with interpolation weight 1 (no out-of-range corner).
 
 Two implementations of one encoding: on CPU (float32 points that need no position gradient, the training
-and query case) compiled kernels (field/native.py, csrc/hashgrid.cpp) fuse corner maths, gather and
+and query case) compiled kernels (ovaf_app/native, native/csrc/hashgrid.cpp) fuse corner maths, gather and
 weighted sum, and their backward returns the table gradient already summed per touched row (a coalesced
 sparse tensor); everywhere else (CUDA, position gradients, no compiler, OVAF_NATIVE=0) the tensor code
 below runs. `encode_torch` is that tensor path by name; tests check the two against each other and
@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import native
+from .. import native
 
 PRIMES = (1, 2654435761, 805459861)
 

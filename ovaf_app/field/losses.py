@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from . import native
+from .. import native
 
 
 def label_columns(labels: torch.Tensor, num_labels: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,7 +119,7 @@ def info_nce_from_cosines(cos: torch.Tensor, inv: torch.Tensor, logit_scale: tor
                           weights: torch.Tensor | None = None, symmetric: bool = True) -> torch.Tensor:
     """The loss from point-label cosines (n, U) and each point's label column `inv` (n,).
 
-    On CPU (float32) a compiled kernel (csrc/losses.cpp) computes it with its gradient in one pass;
+    On CPU (float32) a compiled kernel (native/csrc/losses.cpp) computes it with its gradient in one pass;
     `info_nce_torch` is the tensor version (other devices, and the reference the tests compare with).
     """
     if (cos.device.type == "cpu" and cos.dtype == torch.float32 and cos.shape[0] > 0 and cos.shape[1] > 0

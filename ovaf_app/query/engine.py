@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError, OvafError
-from ..field import native
+from .. import native
 from ..field.features import FeatureCache, HeadFeatures, features_path_for
 from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
@@ -200,7 +200,7 @@ class QueryEngine:
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = vocab.load_knowledge()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
-        # One or two instructions go through the compiled half-precision mat-vec (field/csrc/scores.cpp), which
+        # One or two instructions go through the compiled half-precision mat-vec (native/csrc/scores.cpp), which
         # reads the coefficients at memory speed (200k points, both heads: 1.3 vs 7.3 ms for torch's float32
         # sgemv). Batches, and builds without it or without F16C, use torch; small caches keep float32 copies
         # for that, as torch's half mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..field import native
+from .. import native
 
 
 @dataclass
@@ -62,7 +62,7 @@ def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0,
               use_native: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(counts, bin edges) of the finite scores over their range.
 
-    The compiled kernel (field/csrc/scores.cpp) when available; this bincount (faster than np.histogram) is
+    The compiled kernel (native/csrc/scores.cpp) when available; this bincount (faster than np.histogram) is
     its reference and the path without it. With range_quantile > 0 the bins span [that quantile, max] and
     lower scores are left out (numpy only)."""
     s = np.asarray(scores, np.float32)

@@ -1,9 +1,10 @@
-"""Compiled CPU kernels (csrc/: hash grid, attention mixing, InfoNCE; the query's scoring pass): build once, load,
-or fall back.
+"""Compiled CPU kernels shared by the stages (csrc/: the field's hash grid, attention mixing and InfoNCE; the scene's
+segment graph; the query's scoring pass): build once, load, or fall back.
 
 `kernels()` returns the loaded extension module, or None when it cannot be used (no C++ compiler, a
-failed build, or OVAF_NATIVE=0); callers then use the pure-torch paths (hashgrid.py, attention.py,
-losses.py), which compute the same values and stay the references the tests compare the kernels against. The
+failed build, or OVAF_NATIVE=0); callers then use the reference paths (field/hashgrid.py, attention.py, losses.py,
+scene/segments.py, query/engine.py and threshold.py), which compute the same values and stay what the tests compare
+the kernels against. The
 build goes through torch.utils.cpp_extension (ninja + the system C++ compiler, OpenMP) into
 ~/.cache/ovaf/native ($OVAF_NATIVE_DIR), in a folder keyed by the sources, flags, torch and Python versions,
 and the CPU (the build is tuned with -march=native), so it happens once per machine (about a minute; `make
@@ -19,7 +20,7 @@ from pathlib import Path
 from types import ModuleType
 
 SOURCES = [Path(__file__).with_name("csrc") / f for f in (
-    "hashgrid.cpp", "attention.cpp", "losses.cpp", "scores.cpp")]
+    "hashgrid.cpp", "attention.cpp", "losses.cpp", "scores.cpp", "segments.cpp")]
 NAME = "ovaf_kernels"
 CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
 # Built on the machine that runs them, so tuned for its CPU (AVX2/AVX-512 loops); the portable flags are the
@@ -82,7 +83,7 @@ def _build_with(flags: list[str], verbose: bool) -> ModuleType:
             spec.loader.exec_module(mod)
             return mod
     out.mkdir(parents=True, exist_ok=True)
-    print(f"ovaf: compiling the field's CPU kernels once for this machine (about a minute) into {out}",
+    print(f"ovaf: compiling the CPU kernels once for this machine (about a minute) into {out}",
           file=sys.stderr, flush=True)
     return cpp_extension.load(name=NAME, sources=[str(p) for p in SOURCES], build_directory=str(out),
                               extra_cflags=flags, extra_ldflags=["-fopenmp"], verbose=verbose)
@@ -98,20 +99,17 @@ def kernels(verbose: bool = False) -> ModuleType | None:
         except Exception as exc:  # noqa: BLE001 - any build failure means: use the torch path
             _STATE["module"] = None
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            warnings.warn(f"ovaf: compiled field kernels unavailable ({first}); using the slower "
+            warnings.warn(f"ovaf: compiled CPU kernels unavailable ({first}); using the slower "
                           "pure-torch path", RuntimeWarning, stacklevel=2)
     return _STATE["module"]  # type: ignore[return-value]
 
 
 def main() -> int:
-    """`python -m ovaf_app.field.native`: build (or find) the kernels and say where; exit 1 if unavailable."""
+    """`python -m ovaf_app.native`: build (or find) the kernels and say where; exit 1 if unavailable."""
     mod = kernels(verbose="-v" in sys.argv)
     if mod is None:
-        print("ovaf: compiled field kernels unavailable; the pure-torch path will be used")
+        print("ovaf: compiled CPU kernels unavailable; the reference (torch, scipy) paths will be used")
         return 1
-    print(f"ovaf: field kernels ready in {_STATE.get('dir', build_dir())}")
+    print(f"ovaf: CPU kernels ready in {_STATE.get('dir', build_dir())}")
     return 0
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

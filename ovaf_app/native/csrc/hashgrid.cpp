@@ -1,5 +1,5 @@
-// CPU kernels of the multiresolution hash encoding (ovaf_app/field/native.py builds them; this file also
-// holds the module's bindings, for attention.cpp's kernels too).
+// CPU kernels of the multiresolution hash encoding (ovaf_app/native builds them; this file also
+// holds the module's bindings, for the other files' kernels too).
 //
 // The same maths as HashGrid.corners/forward in hashgrid.py (which stays the reference and the CUDA path):
 // per level a corner lattice of resolution R, dense rows x + y(R+1) + z(R+1)^2 where they fit, else the
@@ -412,6 +412,10 @@ at::Tensor half_matvec(at::Tensor coef, at::Tensor queries);
 bool half_matvec_vectorised(int64_t k);
 std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 
+// segments.cpp
+at::Tensor segment_components(at::Tensor xyz, at::Tensor normals, at::Tensor known, at::Tensor colors, int64_t k,
+                              double radius, double min_cos, double color_tol);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("info_nce_forward", &info_nce_forward, "grouped InfoNCE with its gradients (CPU)");
   m.def("attention_forward", &attention_forward, "centre-query token attention mixing, forward (CPU)");
@@ -422,4 +426,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("half_matvec", &half_matvec, "float16 coefficients times float32 queries, (n, m) float32 (CPU)");
   m.def("half_matvec_vectorised", &half_matvec_vectorised, "whether half_matvec has a vector path for rows of k coefficients");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
+  m.def("segment_components", &segment_components, "components of the kNN segmentation graph (CPU)");
 }

@@ -1,0 +1,4 @@
+"""`python -m ovaf_app.native`: build (or find) the compiled kernels."""
+from . import main
+
+raise SystemExit(main())
