@@ -34,6 +34,22 @@ def test_ply_round_trip_with_extras(tmp_path):
     assert read_ply(tmp_path / "c.ply")["score"][7] == 7.0
 
 
+
+def test_ply_with_non_finite_points_is_refused_and_broken_normals_become_unknown(tmp_path):
+    from ovaf_app.errors import InputError
+
+    xyz = np.zeros((5, 3), np.float32) + np.arange(5, dtype=np.float32)[:, None]
+    nrm = np.tile(np.float32([0, 0, 1]), (5, 1))
+    nrm[1] = np.nan
+    write_cloud_ply(tmp_path / "ok.ply", xyz, np.zeros((5, 3), np.uint8), nrm)
+    _, _, n2 = read_cloud_ply(tmp_path / "ok.ply")
+    assert np.isfinite(n2).all() and not n2[1].any() and n2[0, 2] == 1
+    xyz[2, 1] = np.inf
+    xyz[4, 0] = np.nan
+    write_cloud_ply(tmp_path / "bad.ply", xyz, np.zeros((5, 3), np.uint8), nrm)
+    with pytest.raises(InputError, match=r"bad\.ply.*2 of 5 vertices have non-finite"):
+        read_cloud_ply(tmp_path / "bad.ply")
+
 def test_fusion_plane_is_voxelised_and_normals_face_camera():
     cloud = fuse_frames([plane_frame(0), plane_frame(1)], FusionConfig(voxel=0.01))
     assert len(cloud) > 100

@@ -103,8 +103,12 @@ def read_cloud_ply(path: str | Path):
             raise InputError(path, f"PLY lacks vertex property {k!r}")
     xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float32)
     n = len(xyz)
+    bad = int(np.count_nonzero(~np.isfinite(xyz).all(axis=1)))
+    if bad:  # every later stage (fingerprints, kNN, hash grid bounds) assumes finite points
+        raise InputError(path, f"{bad} of {n} vertices have non-finite (NaN or inf) coordinates")
     rgb = (np.stack([cols["red"], cols["green"], cols["blue"]], 1).astype(np.uint8)
            if "red" in cols else np.zeros((n, 3), np.uint8))
-    normals = (np.stack([cols["nx"], cols["ny"], cols["nz"]], 1).astype(np.float32)
+    normals = (np.nan_to_num(np.stack([cols["nx"], cols["ny"], cols["nz"]], 1).astype(np.float32),
+                             nan=0.0, posinf=0.0, neginf=0.0)   # a broken normal becomes unknown (zero)
                if "nx" in cols else np.zeros((n, 3), np.float32))
     return xyz, rgb, normals
