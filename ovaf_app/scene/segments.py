@@ -53,9 +53,9 @@ def compute_segments(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray, voxe
                      cfg: SegmentConfig | None = None, use_native: bool = True) -> np.ndarray:
     """(N,) int32 segment label per point, labels 0..S-1 (see module docstring).
 
-    The graph's components come from the compiled kernel (native/csrc/segments.cpp: a cube-binned neighbour
-    search and a union-find, 2M points in ~1 s against ~11 s) when it is available, else from `graph_components`,
-    the cKDTree + scipy reference, which gives the same labels.
+    The graph's components come from the compiled kernel (native/csrc/segments.cpp: a cube-binned exact kNN
+    search and a union-find; 2M points 1.6 s against 12 s on 2 cores) when it is available, else from
+    `graph_components`, the cKDTree + scipy reference, which gives the same labels.
     """
     cfg = cfg or SegmentConfig()
     xyz = np.asarray(xyz, np.float64)
@@ -73,11 +73,15 @@ def compute_segments(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray, voxe
     min_cos = float(np.cos(np.deg2rad(cfg.normal_deg)))
     radius = cfg.max_edge_voxels * voxel
     kern = native.kernels() if use_native and k <= 64 else None
+    comp = None
     if kern is not None:
-        comp = kern.segment_components(torch.from_numpy(np.ascontiguousarray(xyz)), torch.from_numpy(nrm),
-                                       torch.from_numpy(known), torch.from_numpy(np.ascontiguousarray(col)),
-                                       k, radius, min_cos, cfg.color_tol).numpy()
-    else:
+        try:
+            comp = kern.segment_components(torch.from_numpy(np.ascontiguousarray(xyz)), torch.from_numpy(nrm),
+                                           torch.from_numpy(known), torch.from_numpy(np.ascontiguousarray(col)),
+                                           k, radius, min_cos, cfg.color_tol).numpy()
+        except RuntimeError:  # input the kernel refuses (a span too wide for its 64-bit cube keys): the reference
+            comp = None
+    if comp is None:
         comp = graph_components(xyz, nrm, known, col, k, radius, min_cos, cfg.color_tol)
     # Split by a coarse grid so segments stay bounded in extent.
     cell = np.floor((xyz - xyz.min(axis=0)) / max(cfg.max_extent, 1e-6)).astype(np.int64)
