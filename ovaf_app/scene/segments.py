@@ -55,7 +55,9 @@ def compute_segments(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray, voxe
 
     The graph's components come from the compiled kernel (native/csrc/segments.cpp: a cube-binned exact kNN
     search and a union-find; 2M points 1.6 s against 12 s on 2 cores) when it is available, else from
-    `graph_components`, the cKDTree + scipy reference, which gives the same labels.
+    `graph_components`, the cKDTree + scipy reference, which gives the same labels except where several
+    neighbours tie for the k-th place (the kernel keeps the lowest index, cKDTree any): on the real 7-Scenes
+    kitchen, 51 of 933k points have such a tie and the two differ by one component of 156k.
     """
     cfg = cfg or SegmentConfig()
     xyz = np.asarray(xyz, np.float64)

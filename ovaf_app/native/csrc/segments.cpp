@@ -1,5 +1,6 @@
 // Connected components of a scene's segmentation graph (ovaf_app/scene/segments.py: the cKDTree + scipy path
-// of compute_segments is the reference, and the tests compare the two).
+// of compute_segments is the reference, and the tests compare the two; they differ only in which of several
+// neighbours tied for the k-th place is kept: here the lowest index).
 //
 // Each point links to its k nearest other points closer than `radius`; a link is cut where the unoriented
 // normals differ (|n_i . n_j| < min_cos, unless either normal is unknown) or the colours do (RGB distance >
