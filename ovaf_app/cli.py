@@ -79,6 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ovaf: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # the machine refused a file (permissions, a full disk, a vanished folder): name it
+        if args.debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ovaf {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # a bug, not bad input: still one line unless --debug
         if args.debug:
             raise

@@ -13,25 +13,57 @@ from .errors import InputError, OvafError
 
 
 def check_writable(path: str | Path, force: bool) -> Path:
-    """Refuse to overwrite an existing file unless `force`."""
+    """Refuse to overwrite an existing file unless `force`, and a place nothing can be written (before any work)."""
     p = Path(path)
     if p.exists() and not force:
         raise OvafError(f"{p}: already exists (use --force to overwrite)")
+    if p.is_dir():
+        raise InputError(p, "is a folder, not a file")
+    check_can_create(p)
     return p
+
+
+def check_can_create(path: str | Path) -> Path:
+    """Fail early, with one line naming `path`, where it could not be created: the nearest existing folder on its way
+    must take a new file (probed with a temp file that is removed at once; missing folders are made later)."""
+    p = Path(path)
+    anc = p.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise InputError(p, f"cannot be created: {anc} is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=anc, prefix=".ovaf-probe-"):
+            pass
+    except OSError as exc:
+        raise InputError(p, f"cannot be created in {anc} ({exc.strerror or exc})") from None
+    return p
+
+
+def _unwritable(target: Path, exc: OSError) -> OSError:
+    """The OSError of a failed write, naming the target rather than its temp path (callers that write caches
+    best-effort still catch OSError; the CLI prints it as one line)."""
+    return type(exc)(exc.errno, f"cannot write ({exc.strerror or exc})", str(target))
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temp path beside `path`; rename it onto `path` only if the block succeeds."""
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=target.parent)
+    except OSError as exc:
+        raise _unwritable(target, exc) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results should have normal permissions
-        os.replace(tmp_path, target)
+        try:
+            os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results should have normal permissions
+            os.replace(tmp_path, target)
+        except OSError as exc:
+            raise _unwritable(target, exc) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -41,8 +73,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temp folder beside `path`; it replaces `path` only if the block succeeds."""
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    except OSError as exc:
+        raise _unwritable(target, exc) from None
     try:
         yield tmp
         if target.exists():

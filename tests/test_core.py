@@ -94,6 +94,45 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_atomic_writes_name_the_target_when_the_place_refuses(tmp_path):
+    from ovaf_app.errors import InputError
+    from ovaf_app.io_utils import atomic_dir, check_can_create, check_writable
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    for ctx in (atomic_path, atomic_dir):
+        with pytest.raises(OSError) as err:
+            with ctx(blocker / "sub" / "out.json"):
+                pass
+        assert err.value.filename == str(blocker / "sub" / "out.json")
+    with pytest.raises(InputError, match="a-file is not a folder"):
+        check_can_create(blocker / "out.json")
+    with pytest.raises(InputError, match="is a folder"):
+        check_writable(tmp_path, force=True)
+    assert check_can_create(tmp_path / "new" / "deeper" / "x.json") == tmp_path / "new" / "deeper" / "x.json"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # the probes leave nothing behind
+
+
+@pytest.mark.parametrize("command", ["ingest", "train"])
+def test_cli_unwritable_output_fails_first_with_one_line(tmp_path, command):
+    blocker = tmp_path / "out" / "a-file"
+    blocker.parent.mkdir()
+    blocker.write_text("x")
+    if command == "ingest":
+        args = ["ingest", "--synthetic", "kitchen", "--out", str(blocker / "scene")]
+    else:  # a real (tiny) scene, so the output check is what stops it, before any labelling
+        from ovaf_app.eval.oracle import make_scene
+
+        args = ["train", str(make_scene(tmp_path / "scene")), "--out", str(blocker / "f.ovaf")]
+    proc = subprocess.run([sys.executable, str(ROOT / "app.py"), *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr and "a-file is not a folder" in lines[0], lines
+    assert [p.name for p in blocker.parent.iterdir()] == ["a-file"]
+    if command == "train":
+        assert not any((tmp_path / "scene" / "cache").glob("labels-*"))  # refused before labelling
+
+
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "app.py"), "ingest", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True)

@@ -329,6 +329,18 @@ def test_cli_query_bad_text_one_line_exit_2_no_output(tmp_path, oracle, capsys, 
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
+def test_cli_query_output_that_cannot_be_created_is_refused_before_any_work(tmp_path, oracle, capsys):
+    store, _, field = oracle
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    for flag in ("--json", "--ply", "--targets"):
+        rc = cli_main(["query", str(store.path), "--field", str(field), "--text", "open the door", flag,
+                       str(blocker / "out")])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and str(blocker / "out") in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
+
+
 def test_cli_query_missing_or_mismatched_field(tmp_path, oracle, capsys):
     store, cache, _ = oracle
     rc = cli_main(["query", str(store.path), "--field", str(tmp_path / "none.ovaf"), "--text", "a", "--json",

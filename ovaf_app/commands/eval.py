@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _benchmark(args: argparse.Namespace) -> int:
     from ..eval.benchmark import run_benchmark
+    from ..io_utils import check_can_create
+
+    check_can_create(Path(args.out) / "benchmark.json")
 
     scenes = tuple(s.strip() for s in args.scenes.split(",") if s.strip())
     bad = [s for s in scenes if s not in ("kitchen", "lab")]

@@ -31,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not args.force and (not out.is_dir() or any(out.iterdir())):
         raise OvafError(f"{out}: already exists (use --force to replace it)")
+    from ..io_utils import check_can_create
+
+    check_can_create(out)
     if args.voxel <= 0 or args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
         raise OvafError("--voxel must be > 0, --stride >= 1 and --max-frames >= 1")
     from ..scene.fusion import FusionConfig

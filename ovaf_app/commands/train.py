@@ -70,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".ovaf":
         raise OvafError(f"{out}: field files end in .ovaf")
+    if out.is_dir():
+        raise OvafError(f"{out}: is a folder, not a field file")
+    from ..io_utils import check_can_create
+
+    check_can_create(out)  # before labelling and training, not after them
     try:
         from ..perception.pipeline import ensure_labels
     except ImportError:
