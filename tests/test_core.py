@@ -133,6 +133,30 @@ def test_cli_unwritable_output_fails_first_with_one_line(tmp_path, command):
         assert not any((tmp_path / "scene" / "cache").glob("labels-*"))  # refused before labelling
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["ingest", "--synthetic", "kitchen", "--voxel", "nan"], "--voxel"),
+    (["ingest", "--synthetic", "kitchen", "--voxel", "-0.01"], "--voxel"),
+    (["ingest", "--synthetic", "kitchen", "--max-depth", "-1"], "--max-depth"),
+    (["ingest", "--synthetic", "kitchen", "--max-depth", "nan"], "--max-depth"),
+    (["train", "{scene}", "--out", "{out}.ovaf", "--max-steps", "0"], "--max-steps"),
+    (["train", "{scene}", "--out", "{out}.ovaf", "--max-steps", "-5"], "--max-steps"),
+    (["render", "{scene}", "--out", "{out}.png", "--point-size", "nan"], "--point-size"),
+    (["render", "{scene}", "--out", "{out}.png", "--point-size", "-3"], "--point-size"),
+])
+def test_cli_bad_numbers_are_refused_before_any_work(tmp_path, capsys, argv, message):
+    from ovaf_app.cli import main as cli_main
+    from ovaf_app.eval.oracle import make_scene
+
+    scene = make_scene(tmp_path / "scene") if "{scene}" in argv else None
+    args = [a.format(scene=scene, out=tmp_path / "out") for a in argv]
+    if args[0] == "ingest":
+        args += ["--out", str(tmp_path / "out")]
+    assert cli_main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not list(tmp_path.glob("out*"))
+
+
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "app.py"), "ingest", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True)

@@ -34,8 +34,11 @@ def run(args: argparse.Namespace) -> int:
     from ..io_utils import check_can_create
 
     check_can_create(out)
-    if args.voxel <= 0 or args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
-        raise OvafError("--voxel must be > 0, --stride >= 1 and --max-frames >= 1")
+    # `not x > 0` (rather than x <= 0) also refuses NaN; --max-depth inf means no limit.
+    if not (0 < args.voxel < float("inf")) or args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
+        raise OvafError("--voxel must be a finite number > 0, --stride >= 1 and --max-frames >= 1")
+    if not args.max_depth > 0:
+        raise OvafError(f"--max-depth must be > 0 metres, got {args.max_depth}")
     from ..scene.fusion import FusionConfig
 
     fusion = FusionConfig(voxel=args.voxel, max_depth=args.max_depth, min_confidence=args.min_confidence)

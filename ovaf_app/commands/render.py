@@ -46,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     store = SceneStore(args.scene)
     if not (16 <= args.width <= 8192 and 16 <= args.height <= 8192):
         raise OvafError(f"image size {args.width}x{args.height}: width and height must be within 16..8192")
+    if args.point_size is not None and not 0 < args.point_size <= 100:  # NaN fails too
+        raise OvafError(f"--point-size must be within (0, 100] pixels, got {args.point_size}")
 
     from ..render import offscreen, views
 

@@ -35,7 +35,9 @@ def build_config(args: argparse.Namespace):
     overrides = {}
     if args.variant:
         overrides["variant"] = args.variant
-    if args.max_steps:
+    if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise OvafError(f"--max-steps must be >= 1, got {args.max_steps}")
         overrides["max_steps"] = args.max_steps
         overrides["min_steps"] = min(cfg.min_steps, args.max_steps)
     return cfg.replace(**overrides) if overrides else cfg
