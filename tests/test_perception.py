@@ -195,6 +195,31 @@ def test_text_encoder_writes_the_disk_cache_in_batches_and_at_exit(text, tmp_pat
     assert text.in_disk_cache("exit flush query")
 
 
+def test_text_encoder_loads_its_model_only_for_texts_missing_from_the_disk_cache(text, tmp_path, monkeypatch):
+    from ovaf_app.perception.text import TextEncoder, model_key
+
+    monkeypatch.setenv("OVAF_CACHE", str(tmp_path / "cache"))
+    texts = ["lazy-load test: open the fridge", "lazy-load test: boil some water"]
+    ref = text.encode(texts)
+    text.flush()
+    lazy = TextEncoder._build(None)                  # a fresh encoder, as in a new process
+    assert not lazy.loaded and lazy.dim == text.dim
+    np.testing.assert_array_equal(lazy.encode(texts), ref)
+    assert not lazy.loaded                           # every text came from the cache
+    new = lazy.encode(["lazy-load test: a text no cache has seen"])
+    assert lazy.loaded
+    np.testing.assert_allclose(new, text.encode(["lazy-load test: a text no cache has seen"]), atol=1e-6)
+    # Without a cache the model loads at once; a model folder whose files change gets a new cache key.
+    monkeypatch.setenv("OVAF_CACHE", str(tmp_path / "empty"))
+    assert TextEncoder._build(None).loaded
+    folder = tmp_path / "model"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    k0 = model_key("m", str(folder))
+    (folder / "config.json").write_text('{"changed": 1}')
+    assert model_key("m", str(folder)) != k0 and model_key("m", "hub/name") == model_key("m", "hub/name")
+
+
 def test_text_encoder_missing_model_is_one_line_error(tmp_path):
     from ovaf_app.perception.text import TextEncoder
 

@@ -55,7 +55,7 @@ class SessionModel:
         from ..query.engine import QueryEngine
 
         engine = QueryEngine(store, Path(field_path))
-        engine.run(["warm up"])  # first-call costs (kernels, allocations) paid here, not on the user's first Enter
+        engine.warm_up()  # first-call costs (models, kernels, allocations) paid here, not on the user's first Enter
         return engine
 
     def run_query(self, engine, text: str, threshold: float | None, enter_time: float) -> Answer:

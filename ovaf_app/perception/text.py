@@ -9,6 +9,10 @@ the whole file per typed query made each new query cost O(cache size).
 
 A few texts (query time) go through the tokenizer and transformer directly, mean-pooled as the model's own
 pooling layer does: sentence-transformers' batching machinery costs ~2 ms of a ~12 ms single-query encode.
+
+The model itself is loaded only when a text is missing from both caches: once the on-disk cache of a model
+exists (it names the model folder's files by size and time, so a replaced model gets a new one), `load` costs
+a file read instead of ~3 s of imports and weights, so a scripted `ovaf query` of known instructions starts fast.
 """
 from __future__ import annotations
 
@@ -52,19 +56,48 @@ def _bundled_path() -> str | None:
 class TextEncoder:
     """`.name`, `.dim`, `.encode(texts) -> (n, dim) float32` with L2-normalised rows."""
 
-    def __init__(self, model, name: str, source: str):
-        self._model = model
+    def __init__(self, model, name: str, source: str, dim: int | None = None):
+        """`model` a loaded SentenceTransformer, or None with `dim` known (from the disk cache): loaded on demand."""
         self.name = name
         self.source = source
-        get_dim = getattr(model, "get_embedding_dimension", None) or model.get_sentence_embedding_dimension
-        self.dim = int(get_dim())
+        self._model_obj = model
+        self.dim = int(_model_dim(model)) if model is not None else int(dim)  # type: ignore[arg-type]
+        self._direct_obj = _mean_pooled_pipeline(model) if model is not None else None
+        self._load_lock = threading.Lock()
         self._mem: dict[str, np.ndarray] = {}
         self._disk: dict[str, np.ndarray] = {}
         self._disk_from: Path | None = None
-        self._disk_key = hashlib.sha1(f"{name}|{source}|{self.dim}".encode()).hexdigest()[:12]
+        self._disk_key = model_key(name, source)
         self._pending: list[str] = []           # encoded texts not yet in the file at _pending_path
         self._pending_path: Path | None = None
-        self._direct = _mean_pooled_pipeline(model)
+
+    @property
+    def _model(self):
+        """The SentenceTransformer, loaded on first use when the encoder was built from its cache."""
+        if self._model_obj is None:
+            with self._load_lock:
+                if self._model_obj is None:
+                    model = _load_model(self.name, self.source)
+                    if int(_model_dim(model)) != self.dim:
+                        raise OvafError(f"text encoder {self.name!r} gives {_model_dim(model)}-dim embeddings but "
+                                        f"its cache {self._disk_path()} holds {self.dim}-dim ones; delete the cache")
+                    self._direct_obj = _mean_pooled_pipeline(model)
+                    self._model_obj = model
+        return self._model_obj
+
+    def ensure_loaded(self) -> None:
+        """Load the model now (a long-lived app does this after start-up, not on the user's first new text)."""
+        self._model  # noqa: B018
+
+    @property
+    def loaded(self) -> bool:
+        """Whether the model itself is in memory (False while every text came from the caches)."""
+        return self._model_obj is not None
+
+    @property
+    def _direct(self) -> tuple | None:
+        self._model  # noqa: B018 - the direct pipeline comes with the model
+        return self._direct_obj
 
     # --- construction -------------------------------------------------------------------------
     @staticmethod
@@ -79,18 +112,13 @@ class TextEncoder:
     @staticmethod
     def _build(name_or_path: str | None) -> "TextEncoder":
         name, source = resolve_identity(name_or_path)
-        try:
-            from sentence_transformers import SentenceTransformer
-
-            with _quiet_transformers():
-                model = SentenceTransformer(source, device="cpu")
-        except Exception as exc:  # offline hub miss, bad folder, missing files: all "not reachable"
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise OvafError(f"text encoder {name!r} could not be loaded ({first[:160]}); give a local "
-                            "sentence-transformers folder as text_encoder in the config, or allow downloads "
-                            "(HF_HUB_OFFLINE=0) for a hub name") from None
-        model.eval()
-        return TextEncoder(model, name, source)
+        path = cache_root() / "text-emb" / f"{model_key(name, source)}.npz"
+        cached = _read_cache(path, None)
+        if cached:  # this model was loaded and cached before: defer loading it until a text is missing
+            enc = TextEncoder(None, name, source, dim=len(next(iter(cached.values()))))
+            enc._disk, enc._disk_from = cached, path
+            return enc
+        return TextEncoder(_load_model(name, source), name, source)
 
     # --- encoding -----------------------------------------------------------------------------
     def encode(self, texts: list[str] | tuple[str, ...], batch_size: int = 64) -> np.ndarray:
@@ -169,6 +197,41 @@ class TextEncoder:
         return _text_key(text) in self._disk
 
 
+def _load_model(name: str, source: str):
+    """The SentenceTransformer at `source` on CPU, in eval mode; any failure is one OvafError line."""
+    try:
+        from sentence_transformers import SentenceTransformer
+
+        with _quiet_transformers():
+            model = SentenceTransformer(source, device="cpu")
+    except Exception as exc:  # offline hub miss, bad folder, missing files: all "not reachable"
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise OvafError(f"text encoder {name!r} could not be loaded ({first[:160]}); give a local "
+                        "sentence-transformers folder as text_encoder in the config, or allow downloads "
+                        "(HF_HUB_OFFLINE=0) for a hub name") from None
+    model.eval()
+    return model
+
+
+def _model_dim(model) -> int:
+    get_dim = getattr(model, "get_embedding_dimension", None) or model.get_sentence_embedding_dimension
+    return int(get_dim())
+
+
+def model_key(name: str, source: str) -> str:
+    """Disk-cache key of a text model: its name and source, and for a local folder the size and modification
+    time of its files (a model replaced in place gets a fresh cache)."""
+    stamp = ""
+    folder = Path(source)
+    if folder.is_dir():
+        try:
+            stamp = ";".join(f"{e.name}:{e.stat().st_size}:{e.stat().st_mtime_ns}"
+                             for e in sorted(os.scandir(folder), key=lambda e: e.name) if e.is_file())
+        except OSError:
+            stamp = "?"
+    return hashlib.sha1(f"{name}|{source}|{stamp}".encode()).hexdigest()[:12]
+
+
 def _mean_pooled_pipeline(model) -> tuple | None:
     """(tokenizer, transformer) of a Transformer -> mean Pooling [-> Normalize] model, else None."""
     try:
@@ -193,13 +256,14 @@ def _flush_all() -> None:
         enc.flush()
 
 
-def _read_cache(path: Path, dim: int) -> dict[str, np.ndarray]:
+def _read_cache(path: Path, dim: int | None) -> dict[str, np.ndarray]:
+    """text key -> embedding from a cache file ({} if absent or corrupt); `dim` None accepts any width."""
     if not path.is_file():
         return {}
     try:
         z = np.load(path, allow_pickle=False)
         keys, emb = z["keys"], z["emb"]
-        if emb.ndim != 2 or emb.shape[1] != dim or len(keys) != len(emb):
+        if emb.ndim != 2 or emb.shape[1] < 1 or (dim is not None and emb.shape[1] != dim) or len(keys) != len(emb):
             return {}
         return {str(k): e for k, e in zip(keys, emb)}
     except (OSError, KeyError, ValueError):

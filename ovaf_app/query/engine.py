@@ -295,6 +295,12 @@ class QueryEngine:
                                        head_scores={h: v[:, j] for h, v in heads.items()}))
         return results
 
+    def warm_up(self) -> None:
+        """Pay first-call costs now: text models an embedding cache let load lazily, kernels, buffers."""
+        for enc in {id(e): e for e in (self.text_encoder, self.visual_encoder) if e is not None}.values():
+            getattr(enc, "ensure_loaded", lambda: None)()
+        self.run(["warm up"])
+
     def describe_point(self, index: int, k: int = 5) -> list[tuple[str, float]]:
         """The k best-matching affordance descriptions (text, cosine) of the field's feature at a cloud point."""
         n = self.cache.num_points

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.signal import find_peaks  # at import: ~0.8 s the first query should not pay
 
 from .. import native
 
@@ -93,7 +94,6 @@ def histogram(scores: np.ndarray, bins: int = 128, range_quantile: float = 0.0,
 
 def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tuple[float, str]:
     """The threshold value and its mode ("auto" or "fallback") for one score vector."""
-    from scipy.signal import find_peaks
 
     cfg = cfg or ThresholdConfig()
     counts, edges = histogram(scores, cfg.bins, cfg.range_quantile)
