@@ -21,7 +21,7 @@ from ovaf_app.query.engine import QueryEngine, load_text_encoder
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.regions import find_regions
 from ovaf_app.query.result import Region
-from ovaf_app.query.threshold import auto_threshold, histogram, select
+from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
 from ovaf_app.scene.ply import read_ply
 from ovaf_app.scene.store import SceneStore
 
@@ -93,6 +93,24 @@ def test_threshold_without_peak_falls_back_to_quantile():
     assert sel.mode == "fallback"
     assert sel.threshold == pytest.approx(np.quantile(s, 0.99), abs=1e-4)
     assert 0.005 < len(sel.indices) / len(s) < 0.015
+
+
+def test_prominent_peaks_equal_scipy_find_peaks():
+    """The threshold's own peak finder against scipy.signal.find_peaks: peaks and left bases, with plateaus
+    (small integer counts), ties, edges and every prominence filter the threshold uses."""
+    from scipy.signal import find_peaks
+
+    rng = np.random.default_rng(0)
+    cases = [np.zeros(5), np.array([0.0, 1, 1, 1, 0]), np.array([2.0, 1, 2]), np.array([0.0, 3, 1, 3, 0, 3, 3])]
+    for t in range(3000):
+        n = int(rng.integers(3, 140))
+        cases.append(rng.integers(0, 6, n).astype(float) if t % 2 else np.log1p(np.abs(rng.normal(0, 50, n))))
+    for i, x in enumerate(cases):
+        pm = [0.0, 0.3, 1.0, 2.0][i % 4]
+        ref, props = find_peaks(x, prominence=pm)
+        got, bases = prominent_peaks(x, pm)
+        np.testing.assert_array_equal(got, ref)
+        np.testing.assert_array_equal(bases, props["left_bases"])
 
 
 def test_histogram_kernel_equals_numpy_bincount():

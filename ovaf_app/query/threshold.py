@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.signal import find_peaks  # at import: ~0.8 s the first query should not pay
 
 from .. import native
 
@@ -106,10 +105,10 @@ def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tu
     smooth = np.convolve(counts.astype(np.float64), _gauss_kernel(cfg.smooth_bins), mode="same")
     # Pad so a bump in the last bin is a peak, and the first bin can be one too.
     h = np.log1p(np.concatenate([[0.0], smooth, [0.0]]))
-    peaks, props = find_peaks(h, prominence=cfg.prominence)
+    peaks, bases = prominent_peaks(h, cfg.prominence)
     peaks = peaks - 1
-    bases = np.clip(props["left_bases"] - 1, 0, cfg.bins - 1) if len(peaks) else np.zeros(0, int)
-    bounds = np.sort(find_peaks(h, prominence=min(cfg.valley_prominence, cfg.prominence))[0] - 1)
+    bases = np.clip(bases - 1, 0, cfg.bins - 1)
+    bounds = np.sort(prominent_peaks(h, min(cfg.valley_prominence, cfg.prominence))[0] - 1)
     tail = np.cumsum(counts[::-1])[::-1]          # tail[i] = points in bins >= i
     min_pts = max(cfg.min_peak_points, cfg.min_peak_fraction * n)
     for p, b in sorted(zip(peaks.tolist(), bases.tolist()), reverse=True):
@@ -128,6 +127,40 @@ def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tu
             break  # reached the background's mode: no answer bump above it
         return thr, "auto"
     return _quantile(scores, cfg.fallback_quantile), "fallback"
+
+
+def prominent_peaks(x: np.ndarray, min_prominence: float) -> tuple[np.ndarray, np.ndarray]:
+    """(peak indices, their left bases) of the local maxima of `x` with prominence >= `min_prominence`: the
+    peaks and `left_bases` of scipy.signal.find_peaks(x, prominence=min_prominence), which the tests compare
+    against (a plateau's peak is its middle). Written out for the ~130-bin histogram because importing
+    scipy.signal costs ~0.6 s of every command's start-up."""
+    v = np.asarray(x, np.float64).tolist()
+    n = len(v)
+    peaks, bases = [], []
+    i = 1
+    while i < n - 1:
+        if v[i - 1] < v[i]:
+            ahead = i + 1
+            while ahead < n - 1 and v[ahead] == v[i]:
+                ahead += 1
+            if v[ahead] < v[i]:
+                peak = (i + ahead - 1) // 2
+                # Prominence: walk each way until a higher sample, keeping the lowest value passed.
+                top, left_min, left_base, j = v[peak], v[peak], peak, peak
+                while j >= 0 and v[j] <= top:
+                    if v[j] < left_min:
+                        left_min, left_base = v[j], j
+                    j -= 1
+                right_min, j = top, peak
+                while j < n and v[j] <= top:
+                    right_min = min(right_min, v[j])
+                    j += 1
+                if top - max(left_min, right_min) >= min_prominence:
+                    peaks.append(peak)
+                    bases.append(left_base)
+                i = ahead
+        i += 1
+    return np.asarray(peaks, np.int64), np.asarray(bases, np.int64)
 
 
 def _quantile(scores: np.ndarray, q: float) -> float:
