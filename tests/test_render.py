@@ -116,10 +116,14 @@ def test_heatmap_legend_and_arrow_target(tabletop, tmp_path):
         offscreen.render_scene(tabletop, out, res, 64, 64, force=False)
 
 
-def test_broken_egl_gives_one_line_error(tabletop, tmp_path):
+@pytest.mark.parametrize("with_query", [False, True])
+def test_broken_egl_gives_one_line_error(tabletop, tabletop_field, tmp_path, with_query):
+    """The probe runs beside the query; its failure still ends the command in one line with nothing written."""
     env = {**os.environ, "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl_vendor.json", "EGL_PLATFORM": "surfaceless"}
-    proc = subprocess.run([sys.executable, "app.py", "render", str(tabletop.path), "--out", str(tmp_path / "x.png")],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    cmd = [sys.executable, "app.py", "render", str(tabletop.path), "--out", str(tmp_path / "x.png")]
+    if with_query:
+        cmd += ["--field", str(tabletop_field), "--text", "open the drawer", "--rerun", str(tmp_path / "r.rrd")]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "headless rendering unavailable" in lines[0] and "Traceback" not in proc.stderr

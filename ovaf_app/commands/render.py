@@ -54,12 +54,16 @@ def run(args: argparse.Namespace) -> int:
     if args.view not in views.NAMED_VIEWS:
         views.frame_camera(store, args.view, args.width, args.height)  # an unknown frame fails here, in one line
 
-    offscreen.probe_egl()  # fail fast, in one line, before any query work
+    # The EGL probe (a subprocess, ~2-3 s) runs while the field answers; it is awaited before any output.
+    offscreen.start_probe()
+    offscreen.import_open3d()  # ~2.5 s of imports, also in parallel with the probe
     result = None
     if args.text is not None:
         from ..query.engine import QueryEngine
 
         result = QueryEngine(store, Path(args.field)).run([args.text], threshold=args.threshold)[0]
+    offscreen.probe_egl()  # one line, nothing written, when headless rendering is unavailable
+    if result is not None:
         print(f"{result.query!r}: threshold {result.threshold:.3f} ({result.mode}), {len(result.selected)} points, "
               f"{len(result.regions)} regions; {result.timing_ms.get('total', 0):.1f} ms")
     t0 = time.perf_counter()

@@ -1,8 +1,8 @@
 """Headless rendering of a scene (and a query's answer) to PNG with Open3D's OffscreenRenderer over EGL.
 
 Hazards handled here: a missing or broken EGL driver can crash the process instead of raising, so the
-renderer is first created in a throw-away subprocess (once per process, result cached) and a failure
-becomes a one-line OvafError; two OffscreenRenderers alive at once abort the process, so this module
+renderer is first created in a throw-away subprocess (once per process, result cached; `start_probe` lets a
+command run it beside its own loading) and a failure becomes a one-line OvafError; two OffscreenRenderers alive at once abort the process, so this module
 keeps exactly one and replaces it only when the image size changes.
 """
 from __future__ import annotations
@@ -38,26 +38,47 @@ r.render_to_image()
 print("OVAF_EGL_OK", flush=True)
 """
 _probe_error: str | None = None   # cached: "" = EGL works, text = why not
+_probe_proc: tuple[subprocess.Popen, float] | None = None  # a probe started early (start_probe), its start time
 _renderer = None                  # the one OffscreenRenderer of this process
 _renderer_size: tuple[int, int] | None = None
+
+
+def _spawn_probe(env: dict[str, str] | None) -> subprocess.Popen:
+    run_env = dict(os.environ if env is None else env)
+    run_env.setdefault("EGL_PLATFORM", "surfaceless")
+    return subprocess.Popen([sys.executable, "-c", _PROBE_CODE], env=run_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def start_probe() -> None:
+    """Start the default-environment probe in the background (a command overlaps its ~2-3 s with loading and
+    querying); the next `probe_egl()` waits for it. A no-op once the result is known or a probe is running."""
+    global _probe_proc
+    if _probe_error is None and _probe_proc is None:
+        _probe_proc = (_spawn_probe(None), time.monotonic())
 
 
 def probe_egl(env: dict[str, str] | None = None, timeout: float = 90.0) -> None:
     """Raise OvafError (one line) unless an OffscreenRenderer can be created; run in a subprocess because
     a broken driver may segfault. Cached per process for the default environment."""
-    global _probe_error
+    global _probe_error, _probe_proc
     if env is None and _probe_error is not None:
         if _probe_error:
             raise OvafError(_probe_error)
         return
-    run_env = dict(os.environ if env is None else env)
-    run_env.setdefault("EGL_PLATFORM", "surfaceless")
+    if env is None and _probe_proc is not None:
+        proc, started = _probe_proc
+        _probe_proc = None
+        left = max(1.0, timeout - (time.monotonic() - started))
+    else:
+        proc, left = _spawn_probe(env), timeout
     try:
-        proc = subprocess.run([sys.executable, "-c", _PROBE_CODE], env=run_env, capture_output=True,
-                              text=True, timeout=timeout)
-        ok = proc.returncode == 0 and "OVAF_EGL_OK" in proc.stdout
-        why = "" if ok else _failure_reason(proc.returncode, proc.stdout + proc.stderr)
+        out, _ = proc.communicate(timeout=left)
+        ok = proc.returncode == 0 and "OVAF_EGL_OK" in out
+        why = "" if ok else _failure_reason(proc.returncode, out)
     except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
         why = f"the EGL renderer did not start within {timeout:.0f} s"
     msg = "" if not why else (
         f"headless rendering unavailable: Open3D could not create an EGL renderer ({why}); install Mesa's EGL "
@@ -79,6 +100,14 @@ def _failure_reason(rc: int, output: str) -> str:
     return pick[-1][:200]
 
 
+def import_open3d():
+    """open3d, imported quietly (safe before the probe: creating a renderer is what a broken EGL crashes on)."""
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d
+
+
 def _get_renderer(width: int, height: int):
     """The process's single OffscreenRenderer at this size (the old one is freed first)."""
     global _renderer, _renderer_size
@@ -88,9 +117,7 @@ def _get_renderer(width: int, height: int):
     if _renderer is not None:
         _renderer = None
         gc.collect()
-    import open3d as o3d
-
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    o3d = import_open3d()
     _renderer = o3d.visualization.rendering.OffscreenRenderer(int(width), int(height))
     _renderer_size = (width, height)
     return _renderer
