@@ -86,6 +86,27 @@ def test_feature_cache_similarity_matches_dense_cosine(tmp_path):
     assert loaded.meta["scene_fingerprint"] == "x"
 
 
+def test_feature_basis_spans_the_top_singular_subspace():
+    """compress takes its basis from the Gram matrix's eigenvectors: orthonormal, and the subspace of the
+    sample's top right-singular vectors (the SVD it replaces)."""
+    import torch
+
+    from ovaf_app.field.features import HeadFeatures
+
+    rng = np.random.default_rng(2)
+    labels = rng.normal(size=(40, 96))
+    mix = rng.dirichlet(np.full(40, 0.3), size=5000)
+    feats = mix @ labels + 0.02 * rng.normal(size=(5000, 96))
+    hf = HeadFeatures.compress(feats, 12)
+    b = hf.basis.numpy().astype(np.float64)
+    assert b.shape == (96, 12)
+    np.testing.assert_allclose(b.T @ b, np.eye(12), atol=1e-5)
+    unit = feats / np.linalg.norm(feats, axis=1, keepdims=True)
+    top = np.linalg.svd(unit, full_matrices=False)[2][:12].T
+    assert np.linalg.svd(top.T @ b, compute_uv=False).min() > 0.9999
+    assert torch.isfinite(hf.coef.float()).all()
+
+
 def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     with pytest.raises(RuntimeError):
         with atomic_path(tmp_path / "x.json") as tmp:

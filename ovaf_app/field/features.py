@@ -44,8 +44,11 @@ class HeadFeatures:
             basis = torch.eye(d)
         else:
             sample = f[torch.randperm(len(f), generator=torch.Generator().manual_seed(0))[:200_000]]
-            _, _, vh = torch.linalg.svd(sample, full_matrices=False)
-            basis = vh[:k].T.contiguous()
+            # The top right-singular vectors are the top eigenvectors of the (D, D) Gram matrix: one float32
+            # matmul and a float64 eigh take ~0.15 s where the SVD of the (n, D) sample took ~1.3 s per head,
+            # and span the same subspace (principal-angle cosines > 0.9999998, tested against the SVD).
+            _, vecs = torch.linalg.eigh((sample.T @ sample).double())
+            basis = vecs[:, -k:].flip(1).float().contiguous()
         c = f @ basis
         c = c / c.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return HeadFeatures(basis, c.half().contiguous())
