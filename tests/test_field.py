@@ -216,6 +216,23 @@ def test_two_pass_feature_cache_matches_dense_compression(trained):
                                    atol=0.03)
 
 
+def test_projected_features_equal_the_projected_reference_features(trained):
+    """The cache pass's shortcut (posterior from trunk-space cosines, projected table) against features @ basis,
+    with and without label decoding."""
+    tmp, store, labels, out, _ = trained
+    model, meta = load_field(out, store)
+    xyz = torch.as_tensor(labels.xyz[:700])
+    for decode in (True, False):
+        model.config = model.config.replace(decode_labels=decode)
+        dense = model.features(xyz, batch=256)
+        bases = {h: torch.linalg.qr(torch.randn(dense[h].shape[1], 8, generator=torch.Generator().manual_seed(1)))[0]
+                 for h in model.heads}
+        got = model.projected_features(xyz, bases, batch=256)
+        for h, b in bases.items():
+            want = torch.nn.functional.normalize(dense[h] @ b, dim=1)
+            torch.testing.assert_close(got[h], want, atol=2e-4, rtol=0)
+
+
 def test_training_lowers_the_loss(tmp_path):
     labels = make_labels(1, 900)
     store = make_store(tmp_path, labels)

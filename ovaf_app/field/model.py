@@ -149,6 +149,38 @@ class AffordanceField(nn.Module):
         return F.normalize(post @ table, dim=1)
 
     @torch.no_grad()
+    def projected_features(self, xyz: torch.Tensor, bases: dict[str, torch.Tensor],
+                           batch: int = 65536) -> dict[str, torch.Tensor]:
+        """Unit rows of `features(xyz)[h] @ bases[h]` (D, k) per head, without forming the (N, D) outputs.
+
+        The posterior needs only the cosines to the label table, which come from the (N, hidden) trunk output
+        (losses.linear_head_cosines); its mean embedding is linear in the table, so it is projected as
+        post @ (table @ basis); the unit-normalisations before the projection are positive scalars that the
+        final one cancels. The cache pass of training runs ~2x faster this way; `features` stays the reference.
+        """
+        from .losses import linear_head_cosines
+
+        was = self.training
+        self.eval()
+        outs: dict[str, list[torch.Tensor]] = {h: [] for h in bases}
+        dev = next(self.parameters()).device
+        for s in range(0, xyz.shape[0], batch):
+            h, _ = self.trunk(xyz[s:s + batch].to(dev, torch.float32))
+            for name, basis in bases.items():
+                lin = self.out_heads[name]
+                b = basis.to(dev, h.dtype)
+                table = getattr(self, f"labels_{name}")
+                if self.config.decode_labels and table.shape[0] > 0:
+                    cos = linear_head_cosines(h, lin.weight, lin.bias, table)
+                    post = torch.softmax(self.logit_scale() * self.config.decode_scale * cos, dim=1)
+                    c = post @ (table @ b)
+                else:
+                    c = h @ (lin.weight.T @ b) + lin.bias @ b
+                outs[name].append(F.normalize(c, dim=1).cpu())
+        self.train(was)
+        return {k: torch.cat(v) for k, v in outs.items()}
+
+    @torch.no_grad()
     def features(self, xyz: torch.Tensor, batch: int = 65536) -> dict[str, torch.Tensor]:
         """L2-normalised head features at arbitrary points (query time: predicted heat, `decode`d), batched."""
         was = self.training
