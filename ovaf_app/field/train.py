@@ -294,7 +294,8 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=cfg.max_steps, initial=st["step"], desc="train field", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=cfg.max_steps, initial=st["step"], desc="train field", unit="step", dynamic_ncols=True,
+                   disable=None)  # None: only on a terminal (no carriage-return spam in logs)
     model.train()
     try:
         with frozen_gc():  # the long-lived objects stay out of the per-step garbage collections (runtime.py)

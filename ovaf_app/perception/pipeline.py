@@ -130,7 +130,7 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n, desc=f"label {store.name} ({name})", unit="frame", file=sys.stderr)
+        bar = tqdm(total=n, desc=f"label {store.name} ({name})", unit="frame", file=sys.stderr, disable=None)
 
     def on_frame(fr, fl, stats) -> None:
         if rec is not None:

@@ -51,5 +51,5 @@ def ingest_capture(src: Path, out: Path, fmt: str = "auto", fusion: FusionConfig
         return write_scene(scene, out, fusion)
     from tqdm import tqdm
 
-    with tqdm(total=len(scene), desc=f"ingest {scene.name}", unit="frame") as bar:
+    with tqdm(total=len(scene), desc=f"ingest {scene.name}", unit="frame", disable=None) as bar:
         return write_scene(scene, out, fusion, on_frame=lambda _i: bar.update(1))

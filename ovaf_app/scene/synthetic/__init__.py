@@ -83,7 +83,7 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
     colour: list[np.ndarray] = []
     depth_mm: list[np.ndarray] = []
     extra: dict[str, object] = {}
-    for i in tqdm(range(n), desc=f"rendering {kind}", unit="frame", disable=not progress):
+    for i in tqdm(range(n), desc=f"rendering {kind}", unit="frame", disable=None if progress else True):
         r = renderer.render(true_poses[i], K)
         depth_mm.append(noisy_depth(r, rng, noise))
         colour.append(noisy_colour(r, rng, noise))
@@ -111,7 +111,7 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
               "room_size_m": list(layout.size)}
     scene = Scene(f"synthetic-{kind}-{seed}", loaders, cloud, source,
                   {"gravity_align": np.eye(4).tolist()})
-    bar = tqdm(total=n, desc="writing scene", unit="frame", disable=not progress)
+    bar = tqdm(total=n, desc="writing scene", unit="frame", disable=None if progress else True)
     try:
         return write_scene(scene, out, fusion, color_ext=".png", extra_files=extra, on_frame=lambda _i: bar.update())
     finally:
