@@ -28,6 +28,18 @@ def features_path_for(field_path: str | Path) -> Path:
     return p.with_name(p.stem + FEATURES_SUFFIX)
 
 
+def basis_from_gram(gram: torch.Tensor, rank: int | None) -> torch.Tensor:
+    """(D, k) orthonormal basis of the top-`rank` eigenvectors of a (D, D) Gram matrix F^T F: the top right-singular
+    vectors of F (the identity when rank >= D). A float64 eigh of the Gram matrix takes ~0.15 s where an SVD of
+    the (n, D) features took ~1.3 s per head, and spans the same subspace (tested against the SVD)."""
+    d = gram.shape[0]
+    k = d if rank is None else min(int(rank), d)
+    if k >= d:
+        return torch.eye(d)
+    _, vecs = torch.linalg.eigh(gram.double())
+    return vecs[:, -k:].flip(1).float().contiguous()
+
+
 @dataclass
 class HeadFeatures:
     basis: torch.Tensor    # (D, k) float32, orthonormal columns
@@ -44,11 +56,7 @@ class HeadFeatures:
             basis = torch.eye(d)
         else:
             sample = f[torch.randperm(len(f), generator=torch.Generator().manual_seed(0))[:200_000]]
-            # The top right-singular vectors are the top eigenvectors of the (D, D) Gram matrix: one float32
-            # matmul and a float64 eigh take ~0.15 s where the SVD of the (n, D) sample took ~1.3 s per head,
-            # and span the same subspace (principal-angle cosines > 0.9999998, tested against the SVD).
-            _, vecs = torch.linalg.eigh((sample.T @ sample).double())
-            basis = vecs[:, -k:].flip(1).float().contiguous()
+            basis = basis_from_gram((sample.T @ sample).double(), k)
         c = f @ basis
         c = c / c.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return HeadFeatures(basis, c.half().contiguous())

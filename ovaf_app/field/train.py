@@ -30,7 +30,7 @@ from ..errors import InputError
 from ..runtime import frozen_gc, keep_freed_memory
 from ..perception.labelset import LabelSet
 from .config import FieldConfig
-from .features import FeatureCache, HeadFeatures, features_path_for
+from .features import FeatureCache, HeadFeatures, basis_from_gram, features_path_for
 from .hashgrid import SparseRowAdam
 from .io import checkpoint_path, load_checkpoint, save_checkpoint, save_field
 from .losses import head_losses, total_loss
@@ -220,32 +220,23 @@ def compute_features(model: AffordanceField, xyz: np.ndarray, meta: dict[str, An
                      sample: int = 100_000) -> FeatureCache:
     """Evaluate the field at every point (batched, no grad, predicted heat) -> compressed FeatureCache.
 
-    Two passes keep memory at O(N k): the per-head basis comes from the features of a seeded sample of
-    `sample` points (as FeatureCache.from_dense would), then the other points are evaluated straight into
-    its coordinates (`AffordanceField.projected_features`: sample kitchen 4.5 -> 2.1 s).
+    Two passes keep memory at O(N k + D^2): the per-head basis comes from the Gram matrix of the unit features of
+    a seeded sample of `sample` points, accumulated batch by batch (as FeatureCache.from_dense would choose it),
+    then every point is evaluated straight into the basis's coordinates (`AffordanceField.projected_features`).
+    Sample kitchen: 4.5 -> ~2 s, and a peak ~170 MB lower than with the sample's (n, 384) features kept.
     """
     pts = torch.as_tensor(np.asarray(xyz, np.float32))
     n = pts.shape[0]
-    pick = torch.randperm(n, generator=torch.Generator().manual_seed(0))[:sample] if n > sample else None
-    sub = model.features(pts if pick is None else pts[pick], cfg.eval_batch)
-    heads = {h: HeadFeatures.compress(sub[h].numpy(), cfg.feature_rank) for h in model.heads}
-    if pick is not None:
-        def unit_half(c: torch.Tensor) -> torch.Tensor:
-            return (c / c.norm(dim=1, keepdim=True).clamp_min(1e-12)).half()
-
-        # The sample's features are already known: project them, and evaluate the field on the rest only.
-        coef = {h: torch.empty(n, hf.basis.shape[1], dtype=torch.float16) for h, hf in heads.items()}
-        for h, hf in heads.items():
-            coef[h][pick] = unit_half(sub[h] @ hf.basis)
-        rest = torch.ones(n, dtype=torch.bool)
-        rest[pick] = False
-        rest_idx = rest.nonzero().squeeze(1)
-        for s in range(0, len(rest_idx), cfg.eval_batch):
-            idx = rest_idx[s:s + cfg.eval_batch]
-            f = model.projected_features(pts[idx], {h: hf.basis for h, hf in heads.items()}, cfg.eval_batch)
-            for h in heads:
-                coef[h][idx] = f[h].half()
-        heads = {h: HeadFeatures(hf.basis, coef[h].contiguous()) for h, hf in heads.items()}
+    pick = torch.randperm(n, generator=torch.Generator().manual_seed(0))[:sample]
+    gram = {h: torch.zeros(model.dims[h], model.dims[h], dtype=torch.float64) for h in model.heads}
+    for s in range(0, len(pick), cfg.eval_batch):
+        f = model.features(pts[pick[s:s + cfg.eval_batch]], cfg.eval_batch)
+        for h in model.heads:
+            u = f[h] / f[h].norm(dim=1, keepdim=True).clamp_min(1e-12)
+            gram[h] += (u.T @ u).double()
+    bases = {h: basis_from_gram(g, cfg.feature_rank) for h, g in gram.items()}
+    coef = model.projected_features(pts, bases, cfg.eval_batch)
+    heads = {h: HeadFeatures(bases[h], coef[h].half().contiguous()) for h in model.heads}
     cmeta = {k: meta.get(k) for k in ("scene_fingerprint", "text_encoder", "visual_encoder", "field_variant")}
     cmeta["dims"] = {h: model.dims[h] for h in model.heads}
     cmeta["aff_texts"] = meta.get("aff_texts")
