@@ -168,14 +168,20 @@ def test_text_encoder_real_sbert_normalised_cached(text, tmp_path, monkeypatch):
 
 
 def test_text_encoder_direct_path_equals_sentence_transformers(text):
-    # Few new texts skip sentence-transformers' batching (mean pooling done here): same embeddings.
+    # Texts skip sentence-transformers' batching (mean pooling done here): the same embeddings.
     assert text._direct is not None
     texts = ["open the fridge", "a longer instruction: lift the black kettle by its handle to pour hot water", "x"]
     ref = text._model.encode(texts, normalize_embeddings=True, convert_to_numpy=True)
-    np.testing.assert_allclose(text._encode_new(texts, 64) / np.linalg.norm(text._encode_new(texts, 64), axis=1,
-                                                                             keepdims=True), ref, atol=1e-5)
-    np.testing.assert_allclose(text._encode_new(texts[1:2], 64)[0] / np.linalg.norm(text._encode_new(texts[1:2], 64)),
-                               ref[1], atol=1e-5)
+    got = text._encode_new(texts)
+    np.testing.assert_allclose(got / np.linalg.norm(got, axis=1, keepdims=True), ref, atol=1e-5)
+
+
+def test_text_embeddings_do_not_depend_on_the_texts_beside_them(text):
+    """Each text is encoded alone: bit-identical whatever else is in the call (a padded batch is not)."""
+    short, long = "open the fridge", "a much longer instruction that pads every shorter text in a batch"
+    alone = text._encode_new([short])[0]
+    np.testing.assert_array_equal(text._encode_new([long, short, "x"])[1], alone)
+    np.testing.assert_array_equal(text._encode_new([short] * 3)[2], alone)
 
 
 def test_text_encoder_writes_the_disk_cache_in_batches_and_at_exit(text, tmp_path, monkeypatch):

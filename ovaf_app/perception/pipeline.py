@@ -27,7 +27,7 @@ from .knowledge import Knowledge
 from .text import TextEncoder, resolve_identity
 
 LABELERS = ("auto", "annotations", "models")
-FORMAT_VERSION = 2  # bump when the labelling code changes its output
+FORMAT_VERSION = 3  # bump when the labelling code changes its output (3: texts embedded one at a time)
 UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise")  # hashed elsewhere, or output-neutral
 
 

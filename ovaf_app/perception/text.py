@@ -7,8 +7,11 @@ in `$OVAF_CACHE` (default `~/.cache/ovaf`) under `text-emb/<model key>.npz`. New
 batches (a call that adds `FLUSH_EVERY` or more, every `FLUSH_EVERY` single queries, and at exit): rewriting
 the whole file per typed query made each new query cost O(cache size).
 
-A few texts (query time) go through the tokenizer and transformer directly, mean-pooled as the model's own
-pooling layer does: sentence-transformers' batching machinery costs ~2 ms of a ~12 ms single-query encode.
+Every text is encoded alone, through the tokenizer and transformer directly, mean-pooled as the model's own
+pooling layer does (sentence-transformers' batching machinery costs ~2 ms of a ~12 ms single-query encode). Alone,
+not in a padded batch: a text's embedding then never depends on which texts it was first encoded with (batches
+differ in the last bits, ~1e-7, and a field trained on labels embedded either way differs by ~0.2 mIoU), so labels,
+caches and fields are reproducible whatever the order of earlier calls. A hundred label texts take ~1 s, once.
 
 The model itself is loaded only when a text is missing from both caches: once the on-disk cache of a model
 exists (it names the model folder's files by size and time, so a replaced model gets a new one), `load` costs
@@ -30,7 +33,7 @@ from ..io_utils import atomic_path
 
 BUNDLED_NAME = "all-MiniLM-L6-v2"
 FLUSH_EVERY = 32     # new embeddings pending before the on-disk cache is rewritten
-DIRECT_MAX = 8       # at most this many new texts take the direct (no batching machinery) path
+EMBEDDING_VERSION = 2  # part of the disk-cache key: bump when how a text becomes a vector changes (2: one at a time)
 _ENCODERS: dict[str, "TextEncoder"] = {}
 _LOCK = threading.Lock()
 
@@ -121,7 +124,7 @@ class TextEncoder:
         return TextEncoder(_load_model(name, source), name, source)
 
     # --- encoding -----------------------------------------------------------------------------
-    def encode(self, texts: list[str] | tuple[str, ...], batch_size: int = 64) -> np.ndarray:
+    def encode(self, texts: list[str] | tuple[str, ...]) -> np.ndarray:
         """(n, dim) float32 L2-normalised embeddings; texts seen before (this process or on disk) are not re-encoded."""
         texts = [str(t) for t in texts]
         if not texts:
@@ -135,7 +138,7 @@ class TextEncoder:
                     self._mem[t] = vec
             new = [t for t in missing if t not in self._mem]
             if new:
-                emb = self._encode_new(new, batch_size)
+                emb = self._encode_new(new)
                 for t, e in zip(new, _normalise(np.asarray(emb, np.float32))):
                     e.setflags(write=False)
                     self._mem[t] = e
@@ -145,19 +148,20 @@ class TextEncoder:
                     self.flush()
         return np.stack([self._mem[t] for t in texts]).astype(np.float32, copy=True)
 
-    def _encode_new(self, texts: list[str], batch_size: int) -> np.ndarray:
-        if self._direct is not None and len(texts) <= DIRECT_MAX:
-            import torch
+    def _encode_new(self, texts: list[str]) -> np.ndarray:
+        """(n, dim) embeddings (not yet normalised), each text on its own (see the module docstring)."""
+        if self._direct is None:  # not a plain mean-pooled model: sentence-transformers, still one at a time
+            return np.concatenate([self._model.encode([t], convert_to_numpy=True, normalize_embeddings=True,
+                                                      show_progress_bar=False) for t in texts])
+        import torch
 
-            tok, body = self._direct
-            with torch.inference_mode():
-                b = tok(texts, padding=True, truncation=True, max_length=self._model.max_seq_length,
-                        return_tensors="pt")
-                out = body(**b).last_hidden_state
-                mask = b["attention_mask"].unsqueeze(-1).to(out.dtype)
-                return ((out * mask).sum(1) / mask.sum(1).clamp_min(1e-9)).float().numpy()
-        return self._model.encode(texts, batch_size=batch_size, convert_to_numpy=True, normalize_embeddings=True,
-                                  show_progress_bar=False)
+        tok, body = self._direct
+        out = []
+        with torch.inference_mode():
+            for t in texts:
+                b = tok([t], truncation=True, max_length=self._model.max_seq_length, return_tensors="pt")
+                out.append(body(**b).last_hidden_state[0].mean(0).float().numpy())  # no padding: a plain mean
+        return np.stack(out)
 
     def flush(self) -> None:
         """Write pending new embeddings to the on-disk cache they belong to."""
@@ -229,7 +233,7 @@ def model_key(name: str, source: str) -> str:
                              for e in sorted(os.scandir(folder), key=lambda e: e.name) if e.is_file())
         except OSError:
             stamp = "?"
-    return hashlib.sha1(f"{name}|{source}|{stamp}".encode()).hexdigest()[:12]
+    return hashlib.sha1(f"{name}|{source}|{stamp}|v{EMBEDDING_VERSION}".encode()).hexdigest()[:12]
 
 
 def _mean_pooled_pipeline(model) -> tuple | None:
