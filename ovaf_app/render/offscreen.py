@@ -2,11 +2,13 @@
 
 Hazards handled here: a missing or broken EGL driver can crash the process instead of raising, so the
 renderer is first created in a throw-away subprocess (once per process, result cached; `start_probe` lets a
-command run it beside its own loading) and a failure becomes a one-line OvafError; two OffscreenRenderers alive at once abort the process, so this module
-keeps exactly one and replaces it only when the image size changes.
+command run it beside its own loading) and a failure becomes a one-line OvafError; two OffscreenRenderers
+alive at once abort the process, so this module keeps exactly one and replaces it only when the image size
+changes.
 """
 from __future__ import annotations
 
+import atexit
 import gc
 import os
 import signal
@@ -56,6 +58,17 @@ def start_probe() -> None:
     global _probe_proc
     if _probe_error is None and _probe_proc is None:
         _probe_proc = (_spawn_probe(None), time.monotonic())
+        atexit.register(_stop_probe)  # a command that fails before awaiting it leaves no probe behind
+
+
+def _stop_probe() -> None:
+    global _probe_proc
+    if _probe_proc is not None:
+        proc, _ = _probe_proc
+        _probe_proc = None
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
 
 
 def probe_egl(env: dict[str, str] | None = None, timeout: float = 90.0) -> None:
