@@ -140,13 +140,21 @@ class AffordanceField(nn.Module):
             out["heat"] = heat_pred
         return out
 
+    def decoding_table(self, name: str) -> torch.Tensor | None:
+        """The head's label table when its outputs are decoded (decode_labels and a table), else None."""
+        table = getattr(self, f"labels_{name}")
+        return table if self.config.decode_labels and table.shape[0] > 0 else None
+
+    def posterior(self, cos: torch.Tensor) -> torch.Tensor:
+        """The decoding posterior over the label table from the head output's cosines to it, (N, C)."""
+        return torch.softmax(self.logit_scale() * self.config.decode_scale * cos, dim=1)
+
     def decode(self, name: str, f: torch.Tensor) -> torch.Tensor:
         """Unit posterior-mean label embeddings for unit head outputs `f` (f itself without label tables)."""
-        table = getattr(self, f"labels_{name}")
-        if not self.config.decode_labels or table.shape[0] == 0:
+        table = self.decoding_table(name)
+        if table is None:
             return f
-        post = torch.softmax(self.logit_scale() * self.config.decode_scale * (f @ table.T), dim=1)
-        return F.normalize(post @ table, dim=1)
+        return F.normalize(self.posterior(f @ table.T) @ table, dim=1)
 
     @torch.no_grad()
     def projected_features(self, xyz: torch.Tensor, bases: dict[str, torch.Tensor],
@@ -169,11 +177,9 @@ class AffordanceField(nn.Module):
             for name, basis in bases.items():
                 lin = self.out_heads[name]
                 b = basis.to(dev, h.dtype)
-                table = getattr(self, f"labels_{name}")
-                if self.config.decode_labels and table.shape[0] > 0:
-                    cos = linear_head_cosines(h, lin.weight, lin.bias, table)
-                    post = torch.softmax(self.logit_scale() * self.config.decode_scale * cos, dim=1)
-                    c = post @ (table @ b)
+                table = self.decoding_table(name)
+                if table is not None:
+                    c = self.posterior(linear_head_cosines(h, lin.weight, lin.bias, table)) @ (table @ b)
                 else:
                     c = h @ (lin.weight.T @ b) + lin.bias @ b
                 outs[name].append(F.normalize(c, dim=1).cpu())
