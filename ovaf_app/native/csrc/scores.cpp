@@ -23,23 +23,14 @@
 
 namespace {
 
-// Horizontal sum of a vector.
-#if defined(__AVX512F__)
-inline float hsum(__m512 a) { return _mm512_reduce_add_ps(a); }
-#elif defined(__F16C__) && defined(__AVX2__) && defined(__FMA__)
-inline float hsum(__m256 a) {
-  const __m128 h = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps(a, 1));
-  const __m128 h2 = _mm_add_ps(h, _mm_movehl_ps(h, h));
-  return _mm_cvtss_f32(_mm_add_ss(h2, _mm_shuffle_ps(h2, h2, 1)));
-}
-#endif
-
 inline float half_to_float(uint16_t bits) {
   c10::Half v;
   std::memcpy(&v, &bits, sizeof v);
   return static_cast<float>(v);
 }
 
+// One block per instruction set: the vector type, its lane count, and the few operations the loops use
+// (a half-precision load that converts in registers, float loads, multiply, FMA, horizontal sum).
 #if defined(__AVX512F__)
 using Vec = __m512;
 constexpr int64_t L = 16;
@@ -49,6 +40,7 @@ inline Vec load_half(const uint16_t* p) {
 inline Vec load(const float* p) { return _mm512_loadu_ps(p); }
 inline Vec mul(Vec a, Vec b) { return _mm512_mul_ps(a, b); }
 inline Vec fma(Vec a, Vec b, Vec c) { return _mm512_fmadd_ps(a, b, c); }
+inline float hsum(Vec a) { return _mm512_reduce_add_ps(a); }
 #define OVAF_VEC 1
 #elif defined(__F16C__) && defined(__AVX2__) && defined(__FMA__)
 using Vec = __m256;
@@ -59,6 +51,11 @@ inline Vec load_half(const uint16_t* p) {
 inline Vec load(const float* p) { return _mm256_loadu_ps(p); }
 inline Vec mul(Vec a, Vec b) { return _mm256_mul_ps(a, b); }
 inline Vec fma(Vec a, Vec b, Vec c) { return _mm256_fmadd_ps(a, b, c); }
+inline float hsum(Vec a) {
+  const __m128 h = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps(a, 1));
+  const __m128 h2 = _mm_add_ps(h, _mm_movehl_ps(h, h));
+  return _mm_cvtss_f32(_mm_add_ss(h2, _mm_shuffle_ps(h2, h2, 1)));
+}
 #define OVAF_VEC 1
 #endif
 
