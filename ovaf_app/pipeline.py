@@ -47,9 +47,10 @@ def ensure_sample_scene(kind: str = "kitchen", seed: int = 0, progress: bool = T
     return out
 
 
-def field_is_current(path: Path, store, config=None) -> bool:
+def field_is_current(path: Path, store, config=None, labels=None) -> bool:
     """True when `path` and its feature cache exist and were trained on this scene (same cloud fingerprint)
-    and, when `config` (a FieldConfig) is given, with exactly that config (a changed default retrains)."""
+    and, when `config` (a FieldConfig) is given, with exactly that config (a changed default retrains) and,
+    when `labels` (a LabelSet) is given, on exactly those labels (changed labelling code retrains)."""
     from .field.features import FeatureCache, features_path_for
     from .field.io import read_field_meta
 
@@ -58,7 +59,10 @@ def field_is_current(path: Path, store, config=None) -> bool:
     try:
         if FeatureCache.read_meta(features_path_for(path)).get("scene_fingerprint") != store.fingerprint:
             return False
-        return config is None or read_field_meta(path).get("config") == config.to_dict()
+        meta = read_field_meta(path)
+        if labels is not None and meta.get("labels_hash") != labels.meta.get("config_hash"):
+            return False
+        return config is None or meta.get("config") == config.to_dict()
     except OvafError:
         return False
 
@@ -74,9 +78,9 @@ def ensure_field(scene_dir: Path, field_path: Path, preset: str = "default", var
 
     store = SceneStore(scene_dir)
     config = FieldConfig.preset(preset, **({"variant": variant} if variant else {}))
-    if not force and field_is_current(field_path, store, config):
-        return field_path
     labels = ensure_labels(store, labeler=labeler, noise=noise, progress=progress)
+    if not force and field_is_current(field_path, store, config, labels):
+        return field_path
     _say(f"training the field of {store.name} ({preset}, {config.variant}) -> {field_path}", progress)
     return train_field(store, labels, field_path, config=config, device=device, progress=progress)
 

@@ -425,7 +425,9 @@ def test_cli_train_bad_config_is_one_line_exit_2(tmp_path, trained):
     assert len(proc.stderr.strip().splitlines()) == 1 and "nope" in proc.stderr and "c.json" in proc.stderr
 
 
-def test_field_is_current_checks_scene_and_config(trained, tmp_path):
+def test_field_is_current_checks_scene_config_and_labels(trained, tmp_path):
+    from dataclasses import replace
+
     from ovaf_app.pipeline import field_is_current
 
     _, store, labels, out, _ = trained
@@ -433,6 +435,9 @@ def test_field_is_current_checks_scene_and_config(trained, tmp_path):
     assert meta == FeatureCache.load(features_path_for(out)).meta and meta["scene_fingerprint"] == store.fingerprint
     assert field_is_current(out, store) and field_is_current(out, store, tiny())
     assert not field_is_current(out, store, tiny(sample_power=0.0))  # a changed setting means: retrain
+    assert field_is_current(out, store, tiny(), labels)
+    relabelled = replace(labels, meta={**labels.meta, "config_hash": "0123456789abcdef"})
+    assert not field_is_current(out, store, tiny(), relabelled)      # so do other labels
     assert not field_is_current(tmp_path / "missing.ovaf", store)
     other = make_store(tmp_path, make_labels(3, 300))
     assert not field_is_current(out, other, tiny())

@@ -347,6 +347,63 @@ def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path):
     assert len(list((gt_scene / "cache").glob("labels-*.npz"))) == 2
 
 
+def _halo_case():
+    """Cloud points 0-9: a handle segment (0); 10-109: its door's segment (1); 110-209: a wall segment (2) with a
+    switch (label 3) on points 110-114. Label 1 = handle, 2 = door, 0 = background."""
+    segment = np.r_[np.zeros(10), np.ones(100), np.full(100, 2)].astype(np.int32)
+    point, label = [], []
+    for p in range(10):
+        point += [p] * 3; label += [1] * 3              # the handle: all handle votes
+    for p in range(10, 110):                            # the door: 30 halo points vote handle, 70 vote door
+        point += [p] * 2; label += [1, 1] if p < 40 else [2, 2]
+    for p in range(110, 210):                           # the wall: background, the switch on 5 points
+        point += [p]; label += [3 if p < 115 else 0]
+    point += [-1, -1]; label += [1, 3]                  # samples that reached no cloud point
+    return np.array(point, np.int64), np.array(label, np.int64), segment
+
+
+def test_halo_samples_of_a_label_off_its_own_segments_are_dropped():
+    from ovaf_app.perception.refine import drop_halo, owned_samples
+
+    point, label, segment = _halo_case()
+    owned = owned_samples(point, label, segment, 0.5)
+    assert owned[:30].all()                              # handle samples on the handle's segment
+    assert not owned[30:90].any() and owned[90:230].all()  # halo on the door: not owned; door samples: owned
+    assert not owned[230:235].any() and not owned[-2:].any()
+    n = len(point)
+    ls = LabelSet(np.zeros((n, 3), np.float32), np.zeros((n, 3), np.uint8), label.astype(np.int32),
+                  np.ones(n, np.float32), np.ones(n, np.float32), np.full(n, -1, np.int32),
+                  [BACKGROUND_TEXT, "handle", "door", "switch"], np.eye(4, 384, dtype=np.float32),
+                  np.zeros((0, 384), np.float32))
+    out, stats = drop_halo(ls, point, segment, 0.5, min_owned=20)
+    keep = np.ones(n, bool); keep[30:90] = False         # only the handle's halo goes
+    np.testing.assert_array_equal(out.aff_id, ls.aff_id[keep])
+    assert stats["dropped"] == 60 and stats["anchored_labels"] == 2
+    assert (out.aff_id == 3).sum() == 6                  # the switch owns no segment: every sample stays
+    # A label with fewer owned samples than min_owned is not anchored: its samples all stay.
+    out, stats = drop_halo(ls, point, segment, 0.5, min_owned=31)
+    assert stats["dropped"] == 0 and len(out) == n
+    # The share decides ownership: at 0.25 the 30 % halo owns the door's segment with the door.
+    assert owned_samples(point, label, segment, 0.25)[30:90].all()
+
+
+def test_labels_are_refined_against_the_scene_segments(gt_scene, text):
+    """The refined labels are the unrefined ones minus the dropped halo samples (same sampling)."""
+    from ovaf_app.perception.pipeline import ensure_labels
+
+    store = SceneStore(gt_scene)
+    raw = ensure_labels(store, "auto", config={"build": {"target_points": 20_000, "halo_share": 0.0}}, progress=False)
+    ls = ensure_labels(store, "auto", config={"build": {"target_points": 20_000}}, progress=False)
+    assert "halo" not in raw.meta and raw.meta["config_hash"] != ls.meta["config_hash"]
+    halo = ls.meta["halo"]
+    assert halo["region_samples"] == int((raw.aff_id > 0).sum()) and len(raw) - len(ls) == halo["dropped"] > 0
+    rows = {r.tobytes() for r in np.c_[raw.xyz, raw.aff_id[:, None].astype(np.float32)]}
+    assert all(r.tobytes() in rows for r in np.c_[ls.xyz, ls.aff_id[:, None].astype(np.float32)])
+    assert (ls.aff_id == 0).sum() == (raw.aff_id == 0).sum()
+    with pytest.raises(OvafError, match="halo_share"):
+        ensure_labels(store, "auto", config={"build": {"halo_share": float("nan")}}, progress=False)
+
+
 def test_rerun_recording_written(gt_scene, tmp_path):
     from ovaf_app.perception.pipeline import ensure_labels
 
@@ -385,6 +442,7 @@ def test_label_cli(tmp_path, gt_scene, capsys, text):
     assert main(["label", str(gt_scene), "--quiet", "--noise", "0.7"]) == 0
     out = capsys.readouterr().out
     assert "annotations" in out and "detections" in out and "points" in out and "labels-" in out
+    assert "region samples dropped" in out
 
 
 def test_sample_kitchen_is_labelled_from_its_ground_truth(tmp_path, text):

@@ -39,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
     print("  objects: " + ", ".join(f"{o} x{n}" for o, n in objects.most_common(12))
           + (" ..." if len(objects) > 12 else ""))
     print(f"  encoders: text {ls.meta.get('text_encoder')}, visual {ls.meta.get('visual_encoder')}")
+    halo = ls.meta.get("halo")
+    if halo:
+        print(f"  halo: {halo['dropped']:,} of {halo['region_samples']:,} region samples dropped (on segments their "
+              f"label does not own)")
     print(f"  cache: {cache_path(store, ls.meta['config_hash'])}")
     if args.rerun:
         print(f"  rerun: {args.rerun}")

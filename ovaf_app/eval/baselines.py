@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.sparse import csr_matrix
-from scipy.spatial import cKDTree
 
 from ..field.features import FeatureCache, HeadFeatures
 from ..perception.labelset import LabelSet
+from ..perception.refine import cloud_indices
 from ..scene.store import SceneStore
 
 
@@ -48,8 +48,7 @@ def fusion_cache(store: SceneStore, labels: LabelSet, max_dist: float | None = N
     """The fusion baseline's FeatureCache on `store`'s cloud (visual head only when object_only)."""
     cloud = store.cloud()
     voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
-    dist, nn = cKDTree(cloud.xyz).query(labels.xyz, k=1, distance_upper_bound=max_dist or 2.0 * voxel)
-    point = np.where(np.isfinite(dist), nn, -1).astype(np.int64)
+    point = cloud_indices(cloud.xyz, labels.xyz, max_dist or 2.0 * voxel)
     n = len(cloud)
     heads = {"visual": _mean_head(point, labels.det_id.astype(np.int64), labels.det_emb, n, rank)}
     if not object_only:

@@ -81,7 +81,7 @@ def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: st
     config = FieldConfig.preset(preset).replace(variant=variant)
     if seed is not None:
         config = config.replace(seed=int(seed))
-    if not field_is_current(path, store, config):
+    if not field_is_current(path, store, config, labels):
         from ..field.train import train_field
 
         _log(f"training {path.name}", progress)

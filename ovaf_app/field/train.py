@@ -103,6 +103,7 @@ def field_meta(store, labels: LabelSet, cfg: FieldConfig, bounds) -> dict[str, A
         "text_encoder": labels.meta.get("text_encoder"),
         "visual_encoder": labels.meta.get("visual_encoder"),
         "labeler": labels.meta.get("labeler"),
+        "labels_hash": labels.meta.get("config_hash"),  # which LabelSet (pipeline.field_is_current)
         "field_variant": cfg.variant,
         "bounds": [list(bounds[0]), list(bounds[1])],
         "aff_texts": list(labels.aff_texts),

@@ -51,6 +51,8 @@ class BuildConfig:
     min_depth: float = 0.1
     max_depth: float = 5.0
     seed: int = 0
+    halo_share: float = 0.5          # perception/refine.py: a label owns a segment at this vote share; 0 = off
+    halo_min_owned: int = 20         # samples on owned segments that make a label's other samples halo
 
     @staticmethod
     def from_dict(d: dict[str, Any] | None) -> "BuildConfig":
@@ -63,6 +65,8 @@ class BuildConfig:
             raise OvafError(f"build config: tau_mode must be one of {TAU_MODES}")
         if cfg.s <= 0 or cfg.target_points < 1:
             raise OvafError("build config: s must be > 0 and target_points >= 1")
+        if not 0.0 <= cfg.halo_share <= 1.0 or cfg.halo_min_owned < 1:
+            raise OvafError("build config: halo_share must be in 0..1 and halo_min_owned >= 1")
         return cfg
 
 

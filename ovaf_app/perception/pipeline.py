@@ -2,10 +2,11 @@
 
 The cache key hashes the scene fingerprint, the labeller's own config() (everything that changes its
 output: models, seed, noise, knowledge digest, ground-truth digest), the build config and the text
-encoder. Config dict (from `label --config FILE`, JSON or TOML) keys used here:
+encoder (and, with halo refinement on, the segment config). Labels are refined against the scene's
+segments before they are cached (perception/refine.py: halo samples of part labels dropped). Config dict (from `label --config FILE`, JSON or TOML) keys used here:
   text_encoder   sentence-transformers model (local folder or hub name); default bundled all-MiniLM-L6-v2
   knowledge      user knowledge JSON merged over ovaf_app/data/affordances.json
-  build          BuildConfig overrides (tau, tau_mode, t, s, background_weight, target_points, ...)
+  build          BuildConfig overrides (tau, tau_mode, t, s, background_weight, target_points, halo_share, ...)
   stride, max_frames   which frames are labelled (default every frame)
   annotations labeller: seed, noise, noise_params, gt_source, clip; models labeller: see perception.models.
 """
@@ -23,11 +24,12 @@ from ..io_utils import read_config_file
 from ..scene.store import SceneStore
 from .build import BuildConfig, build_labelset
 from .labelset import LabelSet
+from .refine import refine_labels
 from .knowledge import Knowledge
 from .text import TextEncoder, resolve_identity
 
 LABELERS = ("auto", "annotations", "models")
-FORMAT_VERSION = 3  # bump when the labelling code changes its output (3: texts embedded one at a time)
+FORMAT_VERSION = 4  # bump when the labelling code changes its output (3: texts embedded one at a time; 4: halo)
 UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise")  # hashed elsewhere, or output-neutral
 
 
@@ -102,6 +104,10 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
            "text_encoder": list(text_id), "stride": stride, "max_frames": max_frames,
            "config": {k: v for k, v in cfg.items() if k not in UNHASHED},
            "knowledge": Knowledge.load(cfg.get("knowledge")).digest}
+    if build_cfg.halo_share > 0:
+        from ..scene.segments import SegmentConfig
+
+        key["segments"] = SegmentConfig().digest()
     if name == "annotations":
         key["noise"] = float(cfg.get("noise", 1.0) if noise is None else noise)
         key["ground_truth"] = ground_truth_digest(store)
@@ -142,6 +148,7 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     try:
         ls = build_labelset(store.iter_frames(stride=stride, max_frames=max_frames), lab, text, n, build_cfg, meta,
                             on_frame)
+        ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned)
         ls.meta["seconds"] = round(time.perf_counter() - t0, 3)
         if rec is not None:
             rec.log_labels(ls)

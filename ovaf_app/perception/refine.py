@@ -1,0 +1,85 @@
+"""Geometric label refinement: region samples that bleed onto surfaces their label does not own are dropped.
+
+A blurred part heatmap spills past the part's silhouette onto whatever lies behind it, so a fridge handle's
+label also lands on a 2-6 cm ring of the door around it (on the sample kitchen 64 % of its samples do), and a
+field or a fusion learns that halo. The scene's segments (scene/segments.py: superpoints cut at creases, colour
+edges and gaps) tell the surfaces apart. Each labelled cloud point votes for its most frequent label; a label
+*owns* a segment when it is the vote of at least `share` of the segment's labelled points. A label that owns
+segments holding at least `min_owned` of its samples is anchored: its samples on segments it does not own are
+halo and are dropped. A label that owns no segment (a part smaller than its segment: the light switch inside
+the wall's segment) keeps every sample. Background samples are never dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from .labelset import BACKGROUND_ID, LabelSet
+
+
+def cloud_indices(cloud_xyz: np.ndarray, xyz: np.ndarray, max_dist: float) -> np.ndarray:
+    """Index of the nearest cloud point of each row of `xyz` within `max_dist` metres, else -1."""
+    from scipy.spatial import cKDTree
+
+    if len(cloud_xyz) == 0 or len(xyz) == 0:
+        return np.full(len(xyz), -1, np.int64)
+    dist, nn = cKDTree(cloud_xyz).query(xyz, k=1, distance_upper_bound=max_dist)
+    return np.where(np.isfinite(dist), nn, -1).astype(np.int64)
+
+
+def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, share: float) -> np.ndarray:
+    """Per sample: does its label own the segment of its cloud point? (False where point is -1.)
+
+    point: (n,) cloud index per sample or -1; label: (n,) label id >= 0; segment: (N,) segment id per cloud point.
+    """
+    ok = point >= 0
+    out = np.zeros(len(point), bool)
+    if not ok.any():
+        return out
+    p, a = point[ok], label[ok].astype(np.int64)
+    n_lab = int(a.max()) + 1
+    keys, votes = np.unique(p * n_lab + a, return_counts=True)
+    kp, ka = keys // n_lab, keys % n_lab
+    order = np.lexsort((ka, -votes, kp))  # per point: most votes first, ties to the lower label id
+    first = np.r_[True, kp[order][1:] != kp[order][:-1]]
+    vp, va = kp[order][first], ka[order][first]
+    seg = segment[vp].astype(np.int64)
+    labelled = np.bincount(seg, minlength=int(segment.max()) + 1)
+    seg_keys, seg_votes = np.unique(seg * n_lab + va, return_counts=True)
+    owned = seg_keys[seg_votes >= share * labelled[seg_keys // n_lab]]
+    sample_keys = segment[p].astype(np.int64) * n_lab + a
+    out[ok] = np.isin(sample_keys, owned)
+    return out
+
+
+def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: float,
+              min_owned: int) -> tuple[LabelSet, dict[str, Any]]:
+    """`labels` without the region samples of anchored labels on segments they do not own, and counts."""
+    aff = labels.aff_id.astype(np.int64)
+    owned = owned_samples(point, aff, segment, share)
+    anchored = np.bincount(aff[owned], minlength=len(labels.aff_texts)) >= int(min_owned)
+    anchored[BACKGROUND_ID] = False
+    drop = (point >= 0) & ~owned & anchored[aff]
+    stats = {"dropped": int(drop.sum()), "region_samples": int((aff != BACKGROUND_ID).sum()),
+             "anchored_labels": int(anchored.sum())}
+    if not drop.any():
+        return labels, stats
+    keep = ~drop
+    return replace(labels, xyz=labels.xyz[keep], rgb=labels.rgb[keep], aff_id=labels.aff_id[keep],
+                   heat=labels.heat[keep], weight=labels.weight[keep], det_id=labels.det_id[keep]), stats
+
+
+def refine_labels(store, labels: LabelSet, share: float, min_owned: int) -> LabelSet:
+    """drop_halo against `store`'s cloud and cached segments; the counts go into labels.meta["halo"]."""
+    from ..scene.segments import ensure_segments
+
+    if share <= 0 or len(labels) == 0:
+        return labels
+    cloud = store.cloud()
+    voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
+    point = cloud_indices(cloud.xyz, labels.xyz, 2.0 * voxel)
+    out, stats = drop_halo(labels, point, ensure_segments(store), share, min_owned)
+    out.meta = {**labels.meta, "halo": stats}
+    return out
