@@ -3,7 +3,8 @@
 The cache key hashes the scene fingerprint, the labeller's own config() (everything that changes its
 output: models, seed, noise, knowledge digest, ground-truth digest), the build config and the text
 encoder (and, with halo refinement on, the segment config). Labels are refined against the scene's
-segments before they are cached (perception/refine.py: halo samples of part labels dropped). Config dict (from `label --config FILE`, JSON or TOML) keys used here:
+segments before they are cached (perception/refine.py: halo samples of part labels dropped).
+Config dict (from `label --config FILE`, JSON or TOML) keys used here:
   text_encoder   sentence-transformers model (local folder or hub name); default bundled all-MiniLM-L6-v2
   knowledge      user knowledge JSON merged over ovaf_app/data/affordances.json
   build          BuildConfig overrides (tau, tau_mode, t, s, background_weight, target_points, halo_share, ...)
