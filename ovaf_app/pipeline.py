@@ -57,8 +57,9 @@ def field_is_current(path: Path, store, config=None, labels=None) -> bool:
     if not (path.is_file() and features_path_for(path).is_file()):
         return False
     try:
-        if FeatureCache.read_meta(features_path_for(path)).get("scene_fingerprint") != store.fingerprint:
-            return False
+        cache_meta = FeatureCache.read_meta(features_path_for(path))
+        if cache_meta.get("scene_fingerprint") != store.fingerprint or not cache_meta.get("observed"):
+            return False  # another scene's, or written before caches held the observations
         meta = read_field_meta(path)
         if labels is not None and meta.get("labels_hash") != labels.meta.get("config_hash"):
             return False

@@ -198,6 +198,15 @@ def test_training_separates_the_two_labels_and_writes_a_consistent_cache(trained
     for j in range(3):
         want = (feats["affordance"] @ emb[j]).numpy()
         np.testing.assert_allclose(cache.similarity("affordance", emb[j].numpy()), want, atol=0.03)
+    # ... and the labels' own per-point means (the observations the query engine averages with the field).
+    from ovaf_app.field.observed import observed_heads, observed_name
+
+    voxel = float(store.meta["cloud"]["voxel"])
+    for h, want in observed_heads(store.cloud().xyz, labels, 2 * voxel, ("visual", "affordance"), 32).items():
+        got = cache.heads[observed_name(h)]
+        torch.testing.assert_close(got.basis, want.basis)
+        torch.testing.assert_close(got.coef, want.coef)
+        assert got.coef.float().norm(dim=1).max() > 0.99        # some points were observed
     # eval_callback saw the cache at every eval_every steps and at the end.
     assert [c[0] for c in curve][:2] == [50, 100] and curve[-1][2] == len(store.cloud())
     assert all(b[1] >= a[1] for a, b in zip(curve, curve[1:]))
@@ -319,7 +328,8 @@ def test_variants_build_train_and_load(tmp_path, variant):
     model, meta = load_field(out, store)
     assert meta["config"]["variant"] == variant
     cache = FeatureCache.load(features_path_for(out))
-    assert set(cache.heads) == set(model.heads) == set(FieldConfig(variant=variant).heads_out)
+    assert set(model.heads) == set(FieldConfig(variant=variant).heads_out) == set(cache.meta["observed"])
+    assert set(cache.heads) == set(model.heads) | {f"observed_{h}" for h in model.heads}
     assert cache.meta["field_variant"] == variant
     assert hasattr(model, "attn") == (variant == "affordance_only" or variant == "visual_only")
 

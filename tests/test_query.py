@@ -228,6 +228,31 @@ def test_engine_weights_and_single_head(oracle):
                                atol=1e-5)
 
 
+def test_engine_averages_the_field_with_its_stored_observations(oracle):
+    """Per head: (1 - w) * the field's cosine + w * the observations' cosine, from one concatenated mat-vec."""
+    from ovaf_app.field.features import FeatureCache
+    from ovaf_app.field.observed import observed_name
+
+    store, cache, _ = oracle
+    obs = oracle_cache(store, load_text_encoder(None), noise=0.08, seed=1, rank=16)  # another basis and rank
+    both = FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in obs.heads.items()}}, dict(cache.meta))
+    texts = ["pull the handle of the refrigerator", "open the fridge door", "turn on the light"]
+    _, field_only, _ = QueryEngine.from_cache(store, cache).scores(texts)
+    _, observed_only, _ = QueryEngine.from_cache(store, obs).scores(texts)
+    for w in (0.0, 0.3, 1.0):
+        eng = QueryEngine.from_cache(store, both, observed=w)
+        for batch in (texts[:1], texts[:2], texts):              # the kernel (1-2 queries) and torch's GEMM
+            _, heads, _ = eng.scores(batch)
+            for h in ("visual", "affordance"):
+                want = (1 - w) * field_only[h][:, :len(batch)] + w * observed_only[h][:, :len(batch)]
+                np.testing.assert_allclose(heads[h], want, atol=2e-3)
+    res = QueryEngine.from_cache(store, both).run(texts[:1])[0]   # naming regions works on the wider rows too
+    assert res.regions and res.regions[0].target.affordance
+    assert set(QueryEngine.from_cache(store, both).cache.heads) == {"visual", "affordance"}
+    with pytest.raises(OvafError, match="observation weight"):
+        QueryEngine.from_cache(store, both, observed=1.5)
+
+
 def test_engine_scores_equal_with_and_without_the_compiled_mat_vec(oracle):
     store, cache, _ = oracle
     fast = QueryEngine.from_cache(store, cache)

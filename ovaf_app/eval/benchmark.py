@@ -3,9 +3,11 @@
 Per scene (generated into the cache folder when missing, labelled with the default simulated-perception
 noise): the full field, the field variants (visual_only, affordance_only, concat, no_neighbourhood), the
 training-free 2D-to-3D fusion baseline and the object-level baseline (eval/baselines.py), all through the
-same QueryEngine and metrics. The query engine's segment prior (query/engine.py) is ablated too: the full
-field and the fusion baseline without it ("no_segment_prior", "fusion_no_segment_prior"; fusion without it
-is the baseline exactly as ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full
+same QueryEngine and metrics (each field method's scores average the field with its stored observations,
+query/engine.py). The query engine's parts are ablated too: the full field without the observations
+("field_only": the trained field alone), and the full field and the fusion baseline without the segment prior
+("no_segment_prior", "fusion_no_segment_prior"; fusion without it is the baseline exactly as
+ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full
 field is also trained with seeds 1..seeds-1 and the spread is reported (one field's score moves by a few
 mIoU points from seed to seed on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
 instructions the nearest label description (Sentence-BERT cosine over the scene's label texts) names a target
@@ -31,9 +33,10 @@ from .metrics import evaluate
 
 VARIANTS = ("full", "visual_only", "affordance_only", "concat", "no_neighbourhood")
 BASELINES = ("fusion", "object_level")
-# Query-engine ablations: method -> the method whose features it queries without the segment prior.
-NO_PRIOR = {"no_segment_prior": "full", "fusion_no_segment_prior": "fusion"}
-METHODS = VARIANTS + ("no_segment_prior",) + BASELINES + ("fusion_no_segment_prior",)
+# Query-engine ablations: method -> (the method whose features it queries, QueryEngine arguments).
+ENGINE_ABLATIONS = {"field_only": ("full", {"observed": 0.0}), "no_segment_prior": ("full", {"smoothing": 0.0}),
+                    "fusion_no_segment_prior": ("fusion", {"smoothing": 0.0})}
+METHODS = VARIANTS + ("field_only", "no_segment_prior") + BASELINES + ("fusion_no_segment_prior",)
 MAX_SEEDS = 10
 NOISE_LEVELS = (0.0, 0.5, 1.0, 1.5, 2.0)
 QUICK_NOISE_LEVELS = (0.0, 1.0, 2.0)
@@ -41,7 +44,7 @@ METHOD_NAMES = {
     "full": "OVA field (full)", "visual_only": "Visual emb. only", "affordance_only": "Affordance emb. only",
     "concat": "Concat fusion", "no_neighbourhood": "No neighbourhood",
     "fusion": "2D-to-3D fusion (training-free)", "object_level": "Object-level (CLIP-Fields-style)",
-    "no_segment_prior": "OVA field, no segment prior", "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
+    "field_only": "OVA field alone (no observations)", "no_segment_prior": "OVA field, no segment prior", "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
 }
 
 
@@ -110,16 +113,17 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
 
     fusions: dict[bool, Any] = {}  # object_only -> baseline cache (fusion and its no-prior ablation share one)
 
-    def engine(m: str, smoothing: float | None = None):
+    def engine(m: str, **options):
         if m in VARIANTS:
             fp = ensure_field(store, labels, fields / f"{kind}-{preset}-{m}.ovaf", m, preset, progress)
-            return QueryEngine(store, fp, smoothing=smoothing)
-        if m in NO_PRIOR:
-            return engine(NO_PRIOR[m], smoothing=0.0)
+            return QueryEngine(store, fp, **options)
+        if m in ENGINE_ABLATIONS:
+            base, opts = ENGINE_ABLATIONS[m]
+            return engine(base, **opts)
         only = m == "object_level"
         if only not in fusions:
             fusions[only] = fusion_cache(store, labels, object_only=only)
-        return QueryEngine.from_cache(store, fusions[only], smoothing=smoothing)
+        return QueryEngine.from_cache(store, fusions[only], **options)
 
     for m in methods:
         t0 = time.perf_counter()

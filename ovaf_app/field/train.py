@@ -7,7 +7,9 @@ are not swamped by large surfaces); the affordance loss uses every point, the vi
 (its detached prediction feeds the affordance embedding, or the label heat with `teacher_heat`); both heads
 also get an alignment term (1 - cosine to their label's embedding, weight `align_weight`) so their features
 sit on the text embeddings queries compare with. The label embedding tables are stored in the field for
-query-time decoding (model.py). With `ema_decay` > 0 the written field is the moving average of the weights.
+query-time decoding (model.py). The feature cache also gets the labels' own per-point means ("observed"
+heads, field/observed.py) that the query engine averages with the field's scores. With `ema_decay` > 0 the
+written field is the moving average of the weights.
 Training stops at `max_steps` or when the mean loss of a `check_every`-step window has not improved by
 `plateau_tol` (relative) for `patience` windows.
 A checkpoint beside the field (`FIELD.ovaf.ckpt`) is written every `checkpoint_every` steps and on any
@@ -35,6 +37,7 @@ from .hashgrid import SparseRowAdam
 from .io import checkpoint_path, load_checkpoint, save_checkpoint, save_field
 from .losses import head_losses, total_loss
 from .model import AffordanceField
+from .observed import observed_heads, observed_name
 
 EvalCallback = Callable[[int, float, FeatureCache], "float | None"]
 
@@ -333,6 +336,10 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     if ema is not None:
         ema.copy_to(model)  # the field is the averaged weights
     cache = compute_features(model, cloud_xyz, meta, cfg)
+    voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01) if store is not None else 0.01
+    cache.heads.update({observed_name(h): hf for h, hf in
+                        observed_heads(cloud_xyz, labels, 2.0 * voxel, model.heads, cfg.feature_rank).items()})
+    cache.meta["observed"] = list(model.heads)  # caches written before observations lack it (field alone)
     cache.save(features_path_for(out))
     save_field(out, model, meta)  # last: an existing field always has its cache
     if eval_callback is not None and st["step"] % cfg.eval_every != 0:

@@ -4,8 +4,9 @@ Synthetic feature caches of 200k and 2M points with realistic structure: the clo
 ~1 cm spacing, split into 0.3 m cells; 70 % of the cells are background (floor, wall, ...) and the rest
 carry one of 34 part/affordance descriptions (40 phrases in all), and each point's
 feature is that description's Sentence-BERT embedding plus noise (cosine ~0.8 to its centre), compressed
-to rank 32 as FeatureCache does for trained fields. Each timed run uses a new instruction, so the text
-encoder really encodes. `query_floor_ms_2m` = bytes of the 2M feature matrices / measured memory read
+to rank 32 as FeatureCache does for trained fields; the observation heads a trained cache also holds are a
+second draw of the same kind, so a query reads twice the coefficients, as on a trained field. Each timed run
+uses a new instruction, so the text encoder really encodes. `query_floor_ms_2m` = bytes of the 2M feature matrices / measured memory read
 bandwidth (numpy sum over a 512 MB array, best of 5): the time to read the features once.
 """
 from __future__ import annotations
@@ -50,6 +51,7 @@ def _build(n: int, root: Path, encoder, noise: float = 0.035, rank: int = 32):
     import torch
 
     from ..field.features import FeatureCache, HeadFeatures
+    from ..field.observed import observed_name
     from ..scene.fusion import FusionConfig
     from ..scene.model import Frame, Intrinsics, PointCloud, Scene
     from ..scene.store import SceneStore, write_scene
@@ -75,7 +77,7 @@ def _build(n: int, root: Path, encoder, noise: float = 0.035, rank: int = 32):
                                    root / f"scene{n}", FusionConfig(voxel=0.01), color_ext=".png"))
     centres = encoder.encode(PHRASES)
     heads = {}
-    for h in ("affordance", "visual"):
+    for h in ("affordance", "visual", observed_name("affordance"), observed_name("visual")):
         sample = np.sort(rng.choice(n, min(n, 100_000), replace=False))
         basis = HeadFeatures.compress(centres[label[sample]] + rng.normal(0, noise, (len(sample), centres.shape[1])),
                                       rank).basis

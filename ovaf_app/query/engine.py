@@ -8,6 +8,14 @@ Combined score = weighted mean of the heads' cosines, weights `HEAD_WEIGHTS` (vi
 the reference's 5 : 10) or the `weights` argument; a cache/variant with one head uses that head alone.
 All instructions of a call are encoded and scored together (one pass over the feature matrix).
 
+Observations (load time, once): a cache written by training also holds the labels' own per-point mean
+embeddings (field/observed.py, the training-free fusion). Each head's score is then (1 - w) * the field's
+cosine + w * the observations' cosine, w = `OBSERVED_WEIGHT` (`observed` argument; 0 = the field alone). The
+two err differently (the field smooths and fills in, the observations are exact where the cameras looked),
+and the average is steadier than either: four seeds, kitchen / lab accuracy 0.84-0.86 / 0.78-0.86 for the
+field alone, 0.86-0.89 / 0.86 averaged. At load the two coefficient blocks of a head are concatenated, with
+the weights folded into the query vector, so a query is still one mat-vec per head (of twice the width).
+
 Segment prior (load time, once): the cached per-point features are blended with the mean feature of the
 point's geometric segment (scene/segments.py: normal-, colour- and gap-bounded superpoints, cached per
 scene), f' = normalise(alpha f_segment + (1 - alpha) f), alpha = `SEGMENT_ALPHA` (`smoothing` argument;
@@ -27,6 +35,7 @@ import torch
 from ..errors import InputError, OvafError
 from .. import native
 from ..field.features import FeatureCache, HeadFeatures, features_path_for
+from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import vocab
@@ -37,6 +46,7 @@ from .threshold import ThresholdConfig, select
 
 HEAD_WEIGHTS = {"visual": 1.0, "affordance": 2.0}
 SEGMENT_ALPHA = 0.8  # fusion baseline, kitchen / lab: 0.7-0.9 all help (+15-25 mIoU); 0.8 best on both
+OBSERVED_WEIGHT = 0.5  # the observations' share of each head's score (an even average; not tuned)
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
 KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM is faster for more
@@ -146,24 +156,26 @@ class QueryEngine:
     """Answers instructions on one scene from its field's feature cache (the network is never run)."""
 
     def __init__(self, store: SceneStore, field_path: str | Path, weights: dict[str, float] | None = None,
-                 threshold_config: ThresholdConfig | None = None, smoothing: float | None = None):
+                 threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
+                 observed: float | None = None):
         field_path = Path(field_path)
         if not field_path.is_file():
             raise InputError(field_path, "field not found (train one with `ovaf train`)")
         fpath = features_path_for(field_path)
         cache = FeatureCache.load(fpath)
-        self._init(store, cache, fpath, weights, threshold_config, smoothing)
+        self._init(store, cache, fpath, weights, threshold_config, smoothing, observed)
 
     @classmethod
     def from_cache(cls, store: SceneStore, cache: FeatureCache, weights: dict[str, float] | None = None,
-                   threshold_config: ThresholdConfig | None = None, smoothing: float | None = None) -> "QueryEngine":
+                   threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
+                   observed: float | None = None) -> "QueryEngine":
         """An engine on an in-memory cache (the cache itself is not modified by the segment prior)."""
         eng = cls.__new__(cls)
-        eng._init(store, cache, "feature cache", weights, threshold_config, smoothing)
+        eng._init(store, cache, "feature cache", weights, threshold_config, smoothing, observed)
         return eng
 
     def _init(self, store: SceneStore, cache: FeatureCache, where: Any, weights: dict[str, float] | None,
-              threshold_config: ThresholdConfig | None, smoothing: float | None) -> None:
+              threshold_config: ThresholdConfig | None, smoothing: float | None, observed: float | None) -> None:
         fp = cache.meta.get("scene_fingerprint")
         if fp != store.fingerprint:
             raise InputError(where, f"belongs to another scene (fingerprint {fp}, scene {store.path} has "
@@ -174,10 +186,14 @@ class QueryEngine:
         self.smoothing = SEGMENT_ALPHA if smoothing is None else float(smoothing)
         if not 0.0 <= self.smoothing <= 1.0:
             raise OvafError(f"segment smoothing must be in 0..1, got {smoothing}")
+        self.observed = OBSERVED_WEIGHT if observed is None else float(observed)
+        if not 0.0 <= self.observed <= 1.0:
+            raise OvafError(f"observation weight must be in 0..1, got {observed}")
         if self.smoothing > 0:
             seg = ensure_segments(store)
             cache = FeatureCache({h: HeadFeatures(hf.basis, smooth_coefficients(hf.coef, seg, self.smoothing))
                                   for h, hf in cache.heads.items()}, dict(cache.meta))
+        cache, self._column_weights = _with_observations(cache, self.observed)
         self.store, self.cache = store, cache
         self.cloud = cloud
         self.threshold_config = threshold_config or ThresholdConfig()
@@ -231,6 +247,8 @@ class QueryEngine:
                                               f"gives {qt.shape[1]}: field and encoder do not match")
         qt = qt / qt.norm(dim=1, keepdim=True).clamp_min(1e-12)
         qk = hf.basis.T @ qt.T                   # (k, m)
+        if head in self._column_weights:         # field and observation blocks: (1 - w) and w
+            qk = qk * self._column_weights[head][:, None]
         if self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
             return self._kernels.half_matvec(hf.coef, qk.T.contiguous())
         coef = self._coef_f32.get(head)
@@ -315,11 +333,16 @@ class QueryEngine:
             texts = [d for _, d, _ in entries]
             emb = {}  # vocabulary embeddings projected onto the head's basis
             if "affordance" in self.cache.heads:
-                emb["affordance"] = self.text_encoder.encode(texts) @ self.cache.heads["affordance"].basis.numpy()
+                emb["affordance"] = self.text_encoder.encode(texts) @ self._weighted_basis("affordance")
             elif "visual" in self.cache.heads and self.visual_encoder is not None:
-                emb["visual"] = self.visual_encoder.encode(texts) @ self.cache.heads["visual"].basis.numpy()
+                emb["visual"] = self.visual_encoder.encode(texts) @ self._weighted_basis("visual")
             self._vocab = (entries, emb)
         return self._vocab
+
+    def _weighted_basis(self, head: str) -> np.ndarray:
+        basis = self.cache.heads[head].basis.numpy()
+        w = self._column_weights.get(head)
+        return basis if w is None else basis * w.numpy()[None, :]
 
     def _describe(self, idx: np.ndarray, k: int) -> list[tuple[str, float]]:
         return [(entries_d, sim) for _, entries_d, sim in self._ranked(idx, k)]
@@ -347,3 +370,24 @@ class QueryEngine:
             return "", "exclude"
         aff, _, sf3d = self._vocabulary()[0][best[0][0]]
         return aff, sf3d
+
+
+def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:
+    """The cache with each head's observations (if stored) appended as extra columns, and the per-column weights
+    (1 - weight for the field's, weight for the observations'); observation heads never stay heads of their own.
+
+    With unit rows in both blocks, [(1 - w) B_f^T q, w B_o^T q] . [c_f, c_o] = (1 - w) cos_f + w cos_o."""
+    heads: dict[str, HeadFeatures] = {}
+    col_w: dict[str, torch.Tensor] = {}
+    for h, hf in cache.heads.items():
+        if h.startswith(OBSERVED_PREFIX):
+            continue
+        ob = cache.heads.get(observed_name(h))
+        usable = ob is not None and ob.basis.shape[0] == hf.basis.shape[0] and ob.coef.shape[0] == hf.coef.shape[0]
+        if not usable or weight <= 0:
+            heads[h] = hf
+            continue
+        heads[h] = HeadFeatures(torch.cat([hf.basis, ob.basis], 1).contiguous(),
+                                torch.cat([hf.coef, ob.coef.to(hf.coef.dtype)], 1).contiguous())
+        col_w[h] = torch.cat([torch.full((hf.basis.shape[1],), 1.0 - weight), torch.full((ob.basis.shape[1],), weight)])
+    return FeatureCache(heads, dict(cache.meta)), col_w
