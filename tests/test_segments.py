@@ -91,6 +91,37 @@ def test_smoothing_denoises_but_keeps_the_handle_apart():
     assert np.allclose(capped, c0, atol=2e-3)
 
 
+def _smooth_reference(coef: torch.Tensor, lab: np.ndarray, alpha: float, max_size: int | None) -> torch.Tensor:
+    """The whole-array expression smooth_coefficients evaluates block by block."""
+    lab_t = torch.as_tensor(lab.astype(np.int64))
+    c = coef.float()
+    s = int(lab_t.max()) + 1
+    size = torch.bincount(lab_t, minlength=s).float()
+    mean = torch.zeros(s, c.shape[1]).index_add_(0, lab_t, c) / size.clamp_min(1)[:, None]
+    mean = mean / mean.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    out = alpha * mean[lab_t] + (1 - alpha) * c
+    if max_size is not None:
+        big = size[lab_t] > max_size
+        out[big] = c[big]
+    return (out / out.norm(dim=1, keepdim=True).clamp_min(1e-12)).to(coef.dtype)
+
+
+def test_blockwise_smoothing_equals_the_whole_array_expression_exactly(monkeypatch):
+    import ovaf_app.scene.segments as segments
+
+    rng = np.random.default_rng(4)
+    n = 5000
+    lab = rng.integers(0, 300, n)
+    coef = torch.as_tensor(rng.normal(size=(n, 16)), dtype=torch.float32)
+    coef = (coef / coef.norm(dim=1, keepdim=True)).half()
+    coef[:7] = 0                                        # unlabelled points
+    for block in (4096, 777, n + 1):                    # ragged last block, several blocks, one block
+        monkeypatch.setattr(segments, "SMOOTH_BLOCK", block)
+        for alpha, cap in ((0.8, None), (0.3, 20), (1.0, None)):
+            out = smooth_coefficients(coef, lab, alpha=alpha, max_size=cap)
+            assert torch.equal(out, _smooth_reference(coef, lab, alpha, cap)), (block, alpha, cap)
+
+
 def test_zero_normals_do_not_cut_and_tiny_inputs_work():
     xyz = np.array([[0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [1, 1, 1]], np.float32)
     lab = compute_segments(xyz, np.zeros_like(xyz), np.full((4, 3), 100, np.uint8), VOXEL)

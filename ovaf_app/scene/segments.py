@@ -34,6 +34,7 @@ from .store import SceneStore
 
 ALGORITHM_VERSION = 2  # part of the cache key: bump when compute_segments changes its output
 CHUNK = 262_144        # points per block of edge tests
+SMOOTH_BLOCK = 65_536  # rows per block of smooth_coefficients (temporaries stay in cache)
 
 
 @dataclass(frozen=True)
@@ -151,19 +152,25 @@ def smooth_coefficients(coef: torch.Tensor, labels: np.ndarray, alpha: float = 0
 
     Zero rows (points no label reached) stay zero in the blend's own part but receive the segment mean, so a
     hole inside a surface inherits its neighbours' feature. Segments larger than `max_size` are left alone.
+    The blend runs in blocks of rows (the same arithmetic per element as the whole-array expression, which the
+    tests keep as the reference): a 2M x 32 cache took ~1 s per head as whole-array temporaries.
     """
     if alpha <= 0 or len(coef) == 0:
         return coef
     lab = torch.as_tensor(np.asarray(labels, np.int64))
-    c = coef.float()
     s = int(lab.max()) + 1
-    sums = torch.zeros(s, c.shape[1]).index_add_(0, lab, c)
+    sums = torch.zeros(s, coef.shape[1]).index_add_(0, lab, coef.float())
     size = torch.bincount(lab, minlength=s).float()
     mean = sums / size.clamp_min(1)[:, None]
-    mean = mean / mean.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    out = alpha * mean[lab] + (1 - alpha) * c
-    if max_size is not None:
-        big = size[lab] > max_size
-        out[big] = c[big]
-    out = out / out.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    return out.to(coef.dtype).contiguous()
+    mean = alpha * (mean / mean.norm(dim=1, keepdim=True).clamp_min(1e-12))
+    big = size > max_size if max_size is not None else None
+    out = torch.empty(coef.shape, dtype=coef.dtype)
+    for a in range(0, len(coef), SMOOTH_BLOCK):
+        c = coef[a:a + SMOOTH_BLOCK].float()
+        rows = lab[a:a + SMOOTH_BLOCK]
+        o = mean[rows].add_(c * (1 - alpha))
+        if big is not None:
+            keep = big[rows]
+            o[keep] = c[keep]
+        out[a:a + SMOOTH_BLOCK] = o.div_(o.norm(dim=1, keepdim=True).clamp_min_(1e-12))
+    return out
