@@ -13,6 +13,7 @@ from ovaf_app.eval.benchmark import markdown_table, plots
 from ovaf_app.eval.metrics import evaluate, query_metrics
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.field.features import features_path_for
+from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query.engine import load_text_encoder
 from ovaf_app.query.result import QueryResult, Region
 from ovaf_app.scene.fusion import FusionConfig
@@ -88,8 +89,7 @@ def test_evaluate_scene_means_in_percent(gt_store):
 
 def test_eval_cli_on_oracle_field_and_table(tmp_path, gt_store, capsys):
     cache = oracle_cache(gt_store, load_text_encoder(None), noise=0.03)
-    field = tmp_path / "f.ovaf"
-    field.write_bytes(b"placeholder")
+    field = save_header_only_field(tmp_path / "f.ovaf", {"scene_fingerprint": gt_store.fingerprint})
     cache.save(features_path_for(field))
     out = tmp_path / "m.json"
     assert cli_main(["eval", str(gt_store.path), "--field", str(field), "--json", str(out)]) == 0

@@ -423,6 +423,12 @@ def test_field_file_round_trip_and_mismatch_errors(trained, tmp_path):
     (tmp_path / "junk.ovaf").write_text("not a field")
     with pytest.raises(InputError, match="junk.ovaf"):
         load_field(tmp_path / "junk.ovaf")
+    from ovaf_app.field.io import read_field_meta, save_header_only_field
+
+    stub = save_header_only_field(tmp_path / "stub.ovaf", {"scene_fingerprint": store.fingerprint})
+    assert read_field_meta(stub)["scene_fingerprint"] == store.fingerprint      # queries read the header ...
+    with pytest.raises(InputError, match=r"stub\.ovaf.*no weights"):              # ... but it is no network
+        load_field(stub, store)
 
 
 def test_cli_train_bad_config_is_one_line_exit_2(tmp_path, trained):

@@ -16,6 +16,7 @@ from ovaf_app.errors import InputError, OvafError
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app import native
 from ovaf_app.field.features import features_path_for
+from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import export
 from ovaf_app.query.engine import QueryEngine, load_text_encoder
 from ovaf_app.query.grasp import FrameViews, grasp_target
@@ -36,8 +37,7 @@ def oracle(tmp_path_factory):
     store = SceneStore(make_scene(d / "scene"))
     enc = load_text_encoder(None)
     cache = oracle_cache(store, enc, noise=0.03)
-    field = d / "oracle.ovaf"
-    field.write_bytes(b"oracle field placeholder: the engine reads only the feature cache beside it")
+    field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
     return store, cache, field
 
@@ -391,12 +391,21 @@ def test_cli_query_missing_or_mismatched_field(tmp_path, oracle, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "none.ovaf" in err and len(err.strip().splitlines()) == 1
     other = cache.__class__(cache.heads, {**cache.meta, "scene_fingerprint": "ffffffffffffffff"})
-    field = tmp_path / "other.ovaf"
-    field.write_bytes(b"x")
+    field = save_header_only_field(tmp_path / "other.ovaf", {"scene_fingerprint": store.fingerprint})
     other.save(features_path_for(field))
     rc = cli_main(["query", str(store.path), "--field", str(field), "--text", "a", "--json", str(tmp_path / "o.json")])
     err = capsys.readouterr().err
     assert rc == 2 and "other.features.safetensors" in err and len(err.strip().splitlines()) == 1
+    # A field of another scene, or a truncated field file, is refused although its cache would answer.
+    good = tmp_path / "good.ovaf"
+    cache.save(features_path_for(good))
+    for fingerprint, cut in (("ffffffffffffffff", False), (store.fingerprint, True)):
+        save_header_only_field(good, {"scene_fingerprint": fingerprint})
+        if cut:
+            good.write_bytes(good.read_bytes()[:-2])
+        rc = cli_main(["query", str(store.path), "--field", str(good), "--text", "a", "--json", str(tmp_path / "o.json")])
+        err = capsys.readouterr().err
+        assert rc == 2 and "good.ovaf" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o.json").exists()
 
 

@@ -32,6 +32,17 @@ def save_field(path: str | Path, model: AffordanceField, meta: dict[str, Any]) -
     return Path(path)
 
 
+def save_header_only_field(path: str | Path, meta: dict[str, Any]) -> Path:
+    """A field file with a header and no weights, beside a feature cache that no training made (an oracle or
+    a test scene's ground-truth features): queries read only its header; `load_field` refuses it."""
+    from safetensors.torch import save_file
+
+    header = {**meta, "format": FORMAT, "version": VERSION, "weights": False}
+    with atomic_path(path) as tmp:
+        save_file({"no_weights": torch.zeros(1)}, str(tmp), metadata={"ovaf_field": json.dumps(header)})
+    return Path(path)
+
+
 def read_field_meta(path: str | Path) -> dict[str, Any]:
     """The header of a field file, validated (InputError naming the file otherwise)."""
     from safetensors import safe_open
@@ -70,6 +81,8 @@ def load_field(path: str | Path, store=None, text_encoder: str | None = None, vi
     p = Path(path)
     meta = read_field_meta(p)
     check_compatible(p, meta, store.fingerprint if store is not None else None, text_encoder, visual_encoder)
+    if meta.get("weights") is False:
+        raise InputError(p, "field file holds no weights (it only accompanies a feature cache)")
     try:
         cfg = FieldConfig.from_dict(meta["config"], p)
         dims = meta["dims"]

@@ -35,6 +35,7 @@ import torch
 from ..errors import InputError, OvafError
 from .. import native
 from ..field.features import FeatureCache, HeadFeatures, features_path_for
+from ..field.io import check_compatible, read_field_meta
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
@@ -159,8 +160,9 @@ class QueryEngine:
                  threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
                  observed: float | None = None):
         field_path = Path(field_path)
-        if not field_path.is_file():
-            raise InputError(field_path, "field not found (train one with `ovaf train`)")
+        # The header is read (and the file's extent checked) although queries use only the feature cache, so a
+        # truncated or foreign field file is refused rather than answered from whatever cache sits beside it.
+        check_compatible(field_path, read_field_meta(field_path), scene_fingerprint=store.fingerprint)
         fpath = features_path_for(field_path)
         cache = FeatureCache.load(fpath)
         self._init(store, cache, fpath, weights, threshold_config, smoothing, observed)

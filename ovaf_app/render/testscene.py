@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..field.features import FeatureCache, features_path_for
+from ..field.io import save_header_only_field
 from ..scene.model import Frame, Intrinsics, PointCloud, Scene
 from ..scene.store import SceneStore, write_scene
 from .views import look_at
@@ -116,6 +117,6 @@ def make_field(store: SceneStore, field_path: str | Path, noise: float = 0.02, s
             "aff_texts": aff_texts}
     field_path = Path(field_path)
     field_path.parent.mkdir(parents=True, exist_ok=True)
-    field_path.write_bytes(b"ovaf test field placeholder: only the feature cache beside it is used\n")
+    save_header_only_field(field_path, meta)
     FeatureCache.from_dense(feats, meta, rank=16).save(features_path_for(field_path))
     return field_path
