@@ -336,7 +336,7 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     if ema is not None:
         ema.copy_to(model)  # the field is the averaged weights
     cache = compute_features(model, cloud_xyz, meta, cfg)
-    voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01) if store is not None else 0.01
+    voxel = store.voxel if store is not None else 0.01
     cache.heads.update({observed_name(h): hf for h, hf in
                         observed_heads(cloud_xyz, labels, 2.0 * voxel, model.heads, cfg.feature_rank).items()})
     cache.meta["observed"] = list(model.heads)  # caches written before observations lack it (field alone)

@@ -186,8 +186,7 @@ class AnnotationLabeler:
             cloud = self.store.cloud()
             self._tree = cKDTree(cloud.xyz)
             self._cloud_ids = self.store.gt_part_ids()
-            voxel = float(self.store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
-            self._max_dist = max(3 * voxel, 0.03)
+            self._max_dist = max(3 * self.store.voxel, 0.03)
         depth = frame.depth
         h, w = depth.shape
         step = max(1, int(round(math.sqrt(h * w / 40_000))))

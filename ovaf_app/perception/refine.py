@@ -78,8 +78,7 @@ def refine_labels(store, labels: LabelSet, share: float, min_owned: int) -> Labe
     if share <= 0 or len(labels) == 0:
         return labels
     cloud = store.cloud()
-    voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
-    point = cloud_indices(cloud.xyz, labels.xyz, 2.0 * voxel)
+    point = cloud_indices(cloud.xyz, labels.xyz, 2.0 * store.voxel)
     out, stats = drop_halo(labels, point, ensure_segments(store), share, min_owned)
     out.meta = {**labels.meta, "halo": stats}
     return out

@@ -212,8 +212,7 @@ class QueryEngine:
         self.text_encoder = load_text_encoder(cache.meta.get("text_encoder"))
         self.visual_encoder = (load_visual_text_encoder(str(cache.meta.get("visual_encoder", "")), self.text_encoder)
                                if "visual" in self.weights else None)
-        voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
-        self.radius = max(3.0 * voxel, 0.015)
+        self.radius = max(3.0 * store.voxel, 0.015)
         self.max_regions = MAX_REGIONS
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = vocab.load_knowledge()

@@ -42,7 +42,7 @@ def log_results(path: str | Path, store: SceneStore, results: list[QueryResult],
         raise OvafError("--rerun needs rerun-sdk (pip install rerun-sdk)") from None
     out = check_writable(path, force)
     cloud = store.cloud()
-    radius = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01) * 0.5
+    radius = store.voxel * 0.5
     with atomic_path(out) as tmp:
         rec = rr.RecordingStream(APP_ID)
         rec.save(str(tmp))

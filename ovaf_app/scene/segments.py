@@ -134,8 +134,7 @@ def ensure_segments(store: SceneStore, cfg: SegmentConfig | None = None) -> np.n
                 return lab
         except (OSError, ValueError):
             pass  # a corrupt cache entry is rebuilt
-    voxel = float(store.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
-    lab = compute_segments(cloud.xyz, cloud.normals, cloud.rgb, voxel, cfg)
+    lab = compute_segments(cloud.xyz, cloud.normals, cloud.rgb, store.voxel, cfg)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:

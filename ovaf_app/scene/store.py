@@ -203,6 +203,11 @@ class SceneStore:
     def fingerprint(self) -> str:
         return str(self.meta["fingerprint"])
 
+    @property
+    def voxel(self) -> float:
+        """The cloud's voxel size in metres (scene.json cloud.voxel; 0.01 when absent or zero)."""
+        return float(self.meta.get("cloud", {}).get("voxel", 0.01) or 0.01)
+
     # --- cloud --------------------------------------------------------------------------------
     def cloud(self) -> PointCloud:
         if self._cloud is None:
