@@ -7,7 +7,7 @@ explicit background ("no affordance here"); detection id -1 means "outside every
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,7 @@ from ..io_utils import atomic_path
 
 BACKGROUND_ID = 0
 BACKGROUND_TEXT = "background"
+ROW_COLUMNS = ("xyz", "rgb", "aff_id", "heat", "weight", "det_id")  # one row per sample
 
 
 @dataclass
@@ -38,9 +39,13 @@ class LabelSet:
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
+    def rows(self, keep: np.ndarray) -> "LabelSet":
+        """The samples selected by `keep` (a boolean mask or indices); tables, detections and meta unchanged."""
+        return replace(self, **{name: getattr(self, name)[keep] for name in ROW_COLUMNS})
+
     def validate(self, where: str | Path = "labelset") -> None:
         n = len(self)
-        for name in ("rgb", "aff_id", "heat", "weight", "det_id"):
+        for name in ROW_COLUMNS[1:]:
             if len(getattr(self, name)) != n:
                 raise InputError(where, f"labelset column {name} has {len(getattr(self, name))} rows, expected {n}")
         if self.aff_texts[:1] != [BACKGROUND_TEXT]:

@@ -11,7 +11,6 @@ the wall's segment) keeps every sample. Background samples are never dropped.
 """
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -66,9 +65,7 @@ def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: f
              "anchored_labels": int(anchored.sum())}
     if not drop.any():
         return labels, stats
-    keep = ~drop
-    return replace(labels, xyz=labels.xyz[keep], rgb=labels.rgb[keep], aff_id=labels.aff_id[keep],
-                   heat=labels.heat[keep], weight=labels.weight[keep], det_id=labels.det_id[keep]), stats
+    return labels.rows(~drop), stats
 
 
 def refine_labels(store, labels: LabelSet, share: float, min_owned: int) -> LabelSet:
