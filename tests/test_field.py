@@ -319,6 +319,20 @@ def test_resume_after_interruption_gives_the_same_field(tmp_path):
         train_field(store, labels, out, tiny(max_steps=60, dim=8), device="cpu", progress=False, resume=True)
 
 
+def test_eval_callback_sees_the_field_alone_and_the_written_cache_adds_the_observations(tmp_path):
+    labels = make_labels(4, 600)
+    store = make_store(tmp_path, labels)
+    seen = []
+    out = train_field(store, labels, tmp_path / "f.ovaf", tiny(max_steps=40, min_steps=40, eval_every=25),
+                      device="cpu", progress=False,
+                      eval_callback=lambda step, sec, cache: seen.append((step, set(cache.heads))))
+    assert [s for s, _ in seen] == [25, 40]                        # 40 is off the grid: the final call
+    assert all(heads == {"visual", "affordance"} for _, heads in seen)
+    written = FeatureCache.load(features_path_for(out))
+    assert set(written.heads) == {"visual", "affordance", "observed_visual", "observed_affordance"}
+    assert set(written.meta["observed"]) == {"visual", "affordance"}
+
+
 @pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "full"])
 def test_variants_build_train_and_load(tmp_path, variant):
     labels = make_labels(4, 600)

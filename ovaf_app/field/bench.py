@@ -4,8 +4,10 @@ Keys: hashgrid_train_points_per_s (forward + backward + optimiser step of the de
 a synthetic room-sized labelset, median of repeats), hashgrid_train_points_per_s_1thread (same with one
 intra-op thread), hashgrid_train_points_per_cpu_s_1thread (per process-CPU second: robust to other load on
 a shared machine), cpu_load_1min (the load the figures were measured under), field_kernels ("compiled" or
-"torch": which implementation ran, see ovaf_app/native), train_seconds_kitchen (default training of the sample kitchen until within 2 mIoU points
-of its final quality), kitchen_final_miou, peak_rss_mb_pipeline, and field_curve_png (mIoU vs seconds).
+"torch": which implementation ran, see ovaf_app/native), train_seconds_kitchen (default training of the sample
+kitchen until within 2 mIoU points of its final quality), kitchen_final_miou (the field alone: the curve scores
+the training's intermediate caches, which hold no observations), peak_rss_mb_pipeline, and field_curve_png
+(mIoU vs seconds).
 Stages that do not exist yet in this build report a *_skipped key instead.
 """
 from __future__ import annotations

@@ -337,10 +337,11 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
         ema.copy_to(model)  # the field is the averaged weights
     cache = compute_features(model, cloud_xyz, meta, cfg)
     voxel = store.voxel if store is not None else 0.01
-    cache.heads.update({observed_name(h): hf for h, hf in
-                        observed_heads(cloud_xyz, labels, 2.0 * voxel, model.heads, cfg.feature_rank).items()})
-    cache.meta["observed"] = list(model.heads)  # caches written before observations lack it (field alone)
-    cache.save(features_path_for(out))
+    observed = observed_heads(cloud_xyz, labels, 2.0 * voxel, model.heads, cfg.feature_rank)
+    # Written with the observations (`observed` in its meta: caches from before lack them and answer with the
+    # field alone); the eval callback sees the field alone at every step, the last one included.
+    FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in observed.items()}},
+                 {**cache.meta, "observed": list(model.heads)}).save(features_path_for(out))
     save_field(out, model, meta)  # last: an existing field always has its cache
     if eval_callback is not None and st["step"] % cfg.eval_every != 0:
         eval_callback(st["step"], st["seconds"], cache)
