@@ -7,9 +7,9 @@ same QueryEngine and metrics (each field method's scores average the field with 
 query/engine.py). The query engine's parts are ablated too: the full field without the observations
 ("field_only": the trained field alone), and the full field and the fusion baseline without the segment prior
 ("no_segment_prior", "fusion_no_segment_prior"; fusion without it is the baseline exactly as
-ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full
-field is also trained with seeds 1..seeds-1 and the spread is reported (one field's score moves by a few
-mIoU points from seed to seed on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
+ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full field is also trained with
+seeds 1..seeds-1 and the spread is reported (one field's score moves by a few mIoU points from seed to seed
+on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
 instructions the nearest label description (Sentence-BERT cosine over the scene's label texts) names a target
 part; for the others the affordance head prefers another part before any field or baseline is involved (the
 visual head's object names rescue a few: "the teal bottle"). Robustness: the full field and the fusion
@@ -44,7 +44,8 @@ METHOD_NAMES = {
     "full": "OVA field (full)", "visual_only": "Visual emb. only", "affordance_only": "Affordance emb. only",
     "concat": "Concat fusion", "no_neighbourhood": "No neighbourhood",
     "fusion": "2D-to-3D fusion (training-free)", "object_level": "Object-level (CLIP-Fields-style)",
-    "field_only": "OVA field alone (no observations)", "no_segment_prior": "OVA field, no segment prior", "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
+    "field_only": "OVA field alone (no observations)", "no_segment_prior": "OVA field, no segment prior",
+    "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
 }
 
 

@@ -6,8 +6,9 @@ carry one of 34 part/affordance descriptions (40 phrases in all), and each point
 feature is that description's Sentence-BERT embedding plus noise (cosine ~0.8 to its centre), compressed
 to rank 32 as FeatureCache does for trained fields; the observation heads a trained cache also holds are a
 second draw of the same kind, so a query reads twice the coefficients, as on a trained field. Each timed run
-uses a new instruction, so the text encoder really encodes. `query_floor_ms_2m` = bytes of the 2M feature matrices / measured memory read
-bandwidth (numpy sum over a 512 MB array, best of 5): the time to read the features once.
+uses a new instruction, so the text encoder really encodes. `query_floor_ms_2m` = bytes of the 2M feature
+matrices / measured memory read bandwidth (numpy sum over a 512 MB array, best of 5): the time to read the
+features once.
 """
 from __future__ import annotations
 
