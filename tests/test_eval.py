@@ -190,3 +190,20 @@ def test_text_ceiling_names_the_part_the_instruction_is_nearest_to(gt_store):
     assert [r["names_target"] for r in tc["queries"]] == [True, False, True]
     assert tc["queries"][1]["nearest"] == "tap/handle" and tc["queries"][2]["nearest"] != "cat/bowl"
     assert tc["names_target"] == 2 and tc["n"] == 3
+
+
+def test_fusion_gaps_compare_against_the_baseline_with_and_without_the_prior():
+    from ovaf_app.eval.benchmark import fusion_gaps
+
+    m = {k: {"mIoU": v, "mPrec": v, "mRec": v, "accuracy": 0.5}
+         for k, v in {"full": 64.0, "field_only": 62.0, "field_only_no_segment_prior": 55.0,
+                      "fusion": 61.0, "fusion_no_segment_prior": 43.0}.items()}
+    scene = {"scene": "s", "methods": m, "seeds": {"mIoU_mean": 63.0}}
+    gaps = fusion_gaps(scene)
+    assert gaps == {"full_vs_fusion": 21.0, "field_alone_vs_fusion_neither_smoothed": 12.0,
+                    "full_vs_fusion_with_segment_prior": 3.0, "field_alone_vs_fusion_both_smoothed": 1.0,
+                    "full_seed_mean_vs_fusion": 20.0}
+    del m["field_only"]                     # a comparison whose method did not run is left out, not zero
+    assert "field_alone_vs_fusion_both_smoothed" not in fusion_gaps(scene)
+    md = markdown_table({"scenes": [{"scene": "s", "methods": m, "fusion_gaps": gaps}]})
+    assert "## Lead over the 2D-to-3D fusion baseline" in md and "| +21.0 |" in md and "| +3.0 |" in md

@@ -4,19 +4,26 @@ Per scene (generated into the cache folder when missing, labelled with the defau
 noise): the full field, the field variants (visual_only, affordance_only, concat, no_neighbourhood), the
 training-free 2D-to-3D fusion baseline and the object-level baseline (eval/baselines.py), all through the
 same QueryEngine and metrics (each field method's scores average the field with its stored observations,
-query/engine.py). The query engine's parts are ablated too: the full field without the observations
-("field_only": the trained field alone), and the full field and the fusion baseline without the segment prior
-("no_segment_prior", "fusion_no_segment_prior"; fusion without it is the baseline exactly as
-ConceptFusion/OpenScene-style methods publish it). With `seeds` > 1 the full field is also trained with
-seeds 1..seeds-1 and the spread is reported (one field's score moves by a few mIoU points from seed to seed
-on these 37-44 queries). Text ceiling (`text_ceiling`): for how many
-instructions the nearest label description (Sentence-BERT cosine over the scene's label texts) names a target
-part; for the others the affordance head prefers another part before any field or baseline is involved (the
-visual head's object names rescue a few: "the teal bottle"). Robustness: the full field and the fusion
-baseline against the perception noise level. Writes benchmark.json, benchmark.md (Table-1 style), and PNG
-plots into the output folder. Scenes are the shared sample scenes (pipeline.ensure_sample_scene) and fields
-are cached in models/benchmark/<scene>-<preset>-<method>[-noise<x>|-seed<k>].ovaf (or CACHE/scenes,
-CACHE/fields with --cache), so a rerun only evaluates.
+query/engine.py).
+
+The query engine's parts are ablated too: the full field without the observations ("field_only": the
+trained field alone), and the full field, the field alone and the fusion baseline without the segment prior
+("no_segment_prior", "field_only_no_segment_prior", "fusion_no_segment_prior"; fusion without it is the
+baseline exactly as ConceptFusion/OpenScene-style methods publish it). The lead over the fusion baseline is
+reported four ways (FUSION_GAPS): against the baseline as published, and against it given our segment prior.
+
+With `seeds` > 1 the full field is also trained with seeds 1..seeds-1 and the spread is reported (one
+field's score moves by a few mIoU points from seed to seed on these 37-44 queries). Text ceiling
+(`text_ceiling`): for how many instructions the nearest label description (Sentence-BERT cosine over the
+scene's label texts) names a target part; for the others the affordance head prefers another part before any
+field or baseline is involved (the visual head's object names rescue a few: "the teal bottle"). Robustness:
+the full field and the fusion baseline (with and without the segment prior) against the perception noise
+level.
+
+Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder. Scenes are the
+shared sample scenes (pipeline.ensure_sample_scene) and fields are cached in
+models/benchmark/<scene>-<preset>-<method>[-noise<x>|-seed<k>].ovaf (or CACHE/scenes, CACHE/fields with
+--cache), so a rerun only evaluates.
 """
 from __future__ import annotations
 
@@ -35,17 +42,29 @@ VARIANTS = ("full", "visual_only", "affordance_only", "concat", "no_neighbourhoo
 BASELINES = ("fusion", "object_level")
 # Query-engine ablations: method -> (the method whose features it queries, QueryEngine arguments).
 ENGINE_ABLATIONS = {"field_only": ("full", {"observed": 0.0}), "no_segment_prior": ("full", {"smoothing": 0.0}),
+                    "field_only_no_segment_prior": ("full", {"observed": 0.0, "smoothing": 0.0}),
                     "fusion_no_segment_prior": ("fusion", {"smoothing": 0.0})}
-METHODS = VARIANTS + ("field_only", "no_segment_prior") + BASELINES + ("fusion_no_segment_prior",)
+METHODS = (VARIANTS + ("field_only", "no_segment_prior", "field_only_no_segment_prior") + BASELINES
+           + ("fusion_no_segment_prior",))
+# The lead over the fusion baseline, four ways: (name, method, baseline). The baseline as the issue and the
+# published methods define it has no segment prior; giving it our engine's prior is the stricter comparison.
+FUSION_GAPS = (
+    ("full_vs_fusion", "full", "fusion_no_segment_prior"),
+    ("field_alone_vs_fusion_neither_smoothed", "field_only_no_segment_prior", "fusion_no_segment_prior"),
+    ("full_vs_fusion_with_segment_prior", "full", "fusion"),
+    ("field_alone_vs_fusion_both_smoothed", "field_only", "fusion"),
+)
+CURVE_METHODS = ("full", "fusion", "fusion_no_segment_prior")  # the robustness curve's columns
 MAX_SEEDS = 10
 NOISE_LEVELS = (0.0, 0.5, 1.0, 1.5, 2.0)
 QUICK_NOISE_LEVELS = (0.0, 1.0, 2.0)
 METHOD_NAMES = {
     "full": "OVA field (full)", "visual_only": "Visual emb. only", "affordance_only": "Affordance emb. only",
     "concat": "Concat fusion", "no_neighbourhood": "No neighbourhood",
-    "fusion": "2D-to-3D fusion (training-free)", "object_level": "Object-level (CLIP-Fields-style)",
+    "fusion": "2D-to-3D fusion + segment prior", "object_level": "Object-level (CLIP-Fields-style)",
     "field_only": "OVA field alone (no observations)", "no_segment_prior": "OVA field, no segment prior",
-    "fusion_no_segment_prior": "2D-to-3D fusion, no segment prior",
+    "fusion_no_segment_prior": "2D-to-3D fusion (as published)",
+    "field_only_no_segment_prior": "OVA field alone, no segment prior",
 }
 
 
@@ -140,16 +159,17 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     curve = []
     for level in noise_levels:
         row: dict[str, float] = {"noise": level}
-        if level == 1.0 and {"full", "fusion"} <= set(out["methods"]):  # the default level: already measured
-            row.update(full=out["methods"]["full"]["mIoU"], fusion=out["methods"]["fusion"]["mIoU"])
+        if level == 1.0 and set(CURVE_METHODS) <= set(out["methods"]):  # the default level: already measured
+            row.update({m: out["methods"][m]["mIoU"] for m in CURVE_METHODS})
             curve.append(row)
             continue
         labels_n = ensure_labels(store, noise=level, progress=progress)
         if "full" in methods:
             fp = ensure_field(store, labels_n, fields / f"{kind}-{preset}-full-noise{level:g}.ovaf", "full", preset, progress)
             row["full"] = evaluate_engine(QueryEngine(store, fp), store, queries)[0]["mIoU"]
-        row["fusion"] = evaluate_engine(QueryEngine.from_cache(store, fusion_cache(store, labels_n)), store,
-                                        queries)[0]["mIoU"]
+        fused = fusion_cache(store, labels_n)
+        for m, options in (("fusion", {}), ("fusion_no_segment_prior", {"smoothing": 0.0})):
+            row[m] = evaluate_engine(QueryEngine.from_cache(store, fused, **options), store, queries)[0]["mIoU"]
         curve.append(row)
         _log(f"{kind}: noise {level:g}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k != "noise"), progress)
     out["noise_curve"] = curve
@@ -218,14 +238,25 @@ def markdown_table(report: dict[str, Any]) -> str:
     spread = [s for s in report["scenes"] if s.get("seeds")]
     if spread:
         lines += ["## Seed spread of the full field", "",
-                  "| scene | seeds | mIoU mean ± std | accuracy mean ± std | per seed mIoU | mean - fusion mIoU |",
+                  "| scene | seeds | mIoU mean ± std | accuracy mean ± std | per seed mIoU | mean - fusion (no prior) |",
                   "|---|---:|---:|---:|---|---:|"]
         for s in spread:
-            sd, fus = s["seeds"], s["methods"].get("fusion")
+            sd, fus = s["seeds"], s["methods"].get("fusion_no_segment_prior")
             gap = f"{sd['mIoU_mean'] - fus['mIoU']:+.1f}" if fus else "-"
             lines.append(f"| {s['scene']} | {len(sd['seeds'])} | {sd['mIoU_mean']:.1f} ± {sd['mIoU_std']:.1f} | "
                          f"{sd['accuracy_mean']:.2f} ± {sd['accuracy_std']:.2f} | "
                          f"{' / '.join(f'{v:.1f}' for v in sd['mIoU'])} | {gap} |")
+        lines.append("")
+    gaps = [s for s in report["scenes"] if s.get("fusion_gaps")]
+    if gaps:
+        lines += ["## Lead over the 2D-to-3D fusion baseline (mIoU points)", "",
+                  "The baseline as ConceptFusion/OpenScene-style methods publish it has no segment prior; "
+                  "the last two rows give it the engine's segment prior too (the stricter comparison).", "",
+                  "| comparison | " + " | ".join(s["scene"] for s in gaps) + " |", "|---|" + "---:|" * len(gaps)]
+        for name, method, base in FUSION_GAPS:
+            cells = [f"{s['fusion_gaps'][name]:+.1f}" if name in s["fusion_gaps"] else "-" for s in gaps]
+            lines.append(f"| {METHOD_NAMES.get(method, method)} - {METHOD_NAMES.get(base, base)} | "
+                         + " | ".join(cells) + " |")
         lines.append("")
     ceil = [s for s in report["scenes"] if s.get("text_ceiling", {}).get("n")]
     if ceil:
@@ -292,6 +323,15 @@ def plots(report: dict[str, Any], out: Path) -> list[Path]:
     return written
 
 
+def fusion_gaps(scene: dict[str, Any]) -> dict[str, float]:
+    """FUSION_GAPS for one scene's report (those whose two methods ran), plus the seed mean's lead."""
+    ms = scene["methods"]
+    gaps = {name: ms[m]["mIoU"] - ms[b]["mIoU"] for name, m, b in FUSION_GAPS if m in ms and b in ms}
+    if scene.get("seeds") and "fusion_no_segment_prior" in ms:
+        gaps["full_seed_mean_vs_fusion"] = scene["seeds"]["mIoU_mean"] - ms["fusion_no_segment_prior"]["mIoU"]
+    return gaps
+
+
 def run_benchmark(out: str | Path, scenes: tuple[str, ...] = ("kitchen", "lab"), cache: str | Path | None = None,
                   preset: str = "default", quick: bool = False, progress: bool = True,
                   run_scene_fn: Callable[..., dict] = run_scene, seeds: int = 1) -> dict[str, Any]:
@@ -309,10 +349,7 @@ def run_benchmark(out: str | Path, scenes: tuple[str, ...] = ("kitchen", "lab"),
     for s in report["scenes"]:
         s.pop("_hist", None)
         ms = s["methods"]
-        if "full" in ms and "fusion" in ms:
-            s["full_minus_fusion_mIoU"] = ms["full"]["mIoU"] - ms["fusion"]["mIoU"]
-            if s.get("seeds"):
-                s["full_seed_mean_minus_fusion_mIoU"] = s["seeds"]["mIoU_mean"] - ms["fusion"]["mIoU"]
+        s["fusion_gaps"] = fusion_gaps(s)
     report["plots"] = [p.name for p in written]
     write_json(out / "benchmark.json", report)
     with atomic_path(out / "benchmark.md") as tmp:

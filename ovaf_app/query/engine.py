@@ -191,6 +191,9 @@ class QueryEngine:
         self.observed = OBSERVED_WEIGHT if observed is None else float(observed)
         if not 0.0 <= self.observed <= 1.0:
             raise OvafError(f"observation weight must be in 0..1, got {observed}")
+        if self.observed <= 0:  # the field alone: the observation heads are not smoothed only to be dropped
+            cache = FeatureCache({h: hf for h, hf in cache.heads.items() if not h.startswith(OBSERVED_PREFIX)},
+                                 dict(cache.meta))
         if self.smoothing > 0:
             seg = ensure_segments(store)
             cache = FeatureCache({h: HeadFeatures(hf.basis, smooth_coefficients(hf.coef, seg, self.smoothing))
