@@ -95,6 +95,31 @@ def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def mark_used(path: Path) -> None:
+    """Best effort: stamp a cache entry as just used (its mtime), so `prune_cache` keeps it longest."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
+def prune_cache(folder: Path, pattern: str, keep: int) -> list[Path]:
+    """Best effort: remove all but the `keep` most recently used files matching `pattern` in `folder` (cache
+    entries of other keys: older configs, noise levels, formats); returns what was removed."""
+    try:
+        entries = sorted(folder.glob(pattern), key=lambda f: f.stat().st_mtime, reverse=True)
+    except OSError:
+        return []
+    removed = []
+    for old in entries[keep:]:
+        try:
+            old.unlink()
+            removed.append(old)
+        except OSError:
+            pass
+    return removed
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -482,3 +482,15 @@ def test_label_columns_equal_torch_unique():
         u, inv = label_columns(labels, k)
         ru, rinv = torch.unique(labels, return_inverse=True)
         assert torch.equal(u, ru) and torch.equal(inv, rinv)
+
+
+def test_cli_train_refuses_to_replace_a_field_without_force(trained, capsys):
+    from ovaf_app.cli import main as cli_main
+
+    _, store, _, out, _ = trained
+    before = out.read_bytes()
+    for extra in ([], ["--resume"]):  # no checkpoint: --resume has nothing to continue, so it is no licence
+        rc = cli_main(["train", str(store.path), "--out", str(out), "--quiet", *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and "already exists" in err and "--force" in err and len(err.strip().splitlines()) == 1
+    assert out.read_bytes() == before and not checkpoint_path(out).exists()

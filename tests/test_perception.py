@@ -347,6 +347,27 @@ def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path):
     assert len(list((gt_scene / "cache").glob("labels-*.npz"))) == 2
 
 
+def test_label_caches_of_other_keys_are_pruned_least_recently_used_first(gt_scene, monkeypatch):
+    from ovaf_app.perception import pipeline
+
+    monkeypatch.setattr(pipeline, "LABEL_CACHE_KEEP", 2)
+    store = SceneStore(gt_scene)
+    cfg = {"build": {"target_points": 5_000}}
+
+    def names():
+        return {p.name for p in (gt_scene / "cache").glob("labels-*.npz")}
+
+    a = pipeline.ensure_labels(store, "annotations", config=cfg, noise=0.5, progress=False)
+    b = pipeline.ensure_labels(store, "annotations", config=cfg, noise=0.0, progress=False)
+    pipeline.ensure_labels(store, "annotations", config=cfg, noise=0.5, progress=False)  # a loaded: used last
+    before = names()
+    c = pipeline.ensure_labels(store, "annotations", config=cfg, noise=1.5, progress=False)
+    after = names()
+    assert len(before) >= 2 and len(after) == 2
+    assert not any(b.meta["config_hash"] in n for n in after)            # the least recently used went
+    assert {a.meta["config_hash"], c.meta["config_hash"]} == {n[len("labels-"):-len(".npz")] for n in after}
+
+
 def _halo_case():
     """Cloud points 0-9: a handle segment (0); 10-109: its door's segment (1); 110-209: a wall segment (2) with a
     switch (label 3) on points 110-114. Label 1 = handle, 2 = door, 0 = background."""

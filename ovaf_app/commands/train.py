@@ -18,6 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", choices=VARIANTS, help="ablation variant (default: full)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default: auto)")
     p.add_argument("--resume", action="store_true", help="continue from FIELD.ovaf.ckpt if an earlier run stopped")
+    p.add_argument("--force", action="store_true", help="replace an existing field file")
     p.add_argument("--labeler", default="auto", choices=("auto", "annotations", "models"),
                    help="where labels come from (default: annotations when the scene has ground truth)")
     p.add_argument("--max-steps", type=int, help="override the number of training steps")
@@ -74,8 +75,12 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError(f"{out}: field files end in .ovaf")
     if out.is_dir():
         raise OvafError(f"{out}: is a folder, not a field file")
+    from ..field.io import checkpoint_path
     from ..io_utils import check_can_create
 
+    # An existing field is replaced only on request; resuming an interrupted retrain of it is that request.
+    if out.exists() and not args.force and not (args.resume and checkpoint_path(out).is_file()):
+        raise OvafError(f"{out}: already exists (use --force to replace it)")
     check_can_create(out)  # before labelling and training, not after them
     try:
         from ..perception.pipeline import ensure_labels

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError, OvafError
-from ..io_utils import read_config_file
+from ..io_utils import mark_used, prune_cache, read_config_file
 from ..scene.store import SceneStore
 from .build import BuildConfig, build_labelset
 from .labelset import LabelSet
@@ -80,6 +80,11 @@ def ground_truth_digest(store: SceneStore) -> str:
     return h.hexdigest()[:16]
 
 
+# Label caches kept per scene, most recently used first: the benchmark's five noise levels and a few configs
+# (each is 5-8 MB on the sample scenes; entries of older keys used to pile up).
+LABEL_CACHE_KEEP = 8
+
+
 def cache_path(store: SceneStore, h: str) -> Path:
     return store.path / "cache" / f"labels-{h}.npz"
 
@@ -116,7 +121,9 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     path = cache_path(store, h)
     if path.is_file() and not force and not rerun_path:
         try:
-            return LabelSet.load(path)
+            ls = LabelSet.load(path)
+            mark_used(path)
+            return ls
         except InputError:
             pass  # a corrupt cache entry is rebuilt
     if name == "models":  # its networks fail fast when unavailable; the text model is needed anyway
@@ -161,4 +168,5 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
         if rec is not None:  # failed part-way: no half-written recording
             rec.abort()
     ls.save(path)
+    prune_cache(path.parent, "labels-*.npz", LABEL_CACHE_KEEP)
     return ls

@@ -28,13 +28,14 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .. import native
-from ..io_utils import atomic_path
+from ..io_utils import atomic_path, mark_used, prune_cache
 from .store import SceneStore
 
 
 ALGORITHM_VERSION = 2  # part of the cache key: bump when compute_segments changes its output
 CHUNK = 262_144        # points per block of edge tests
 SMOOTH_BLOCK = 65_536  # rows per block of smooth_coefficients (temporaries stay in cache)
+SEGMENT_CACHE_KEEP = 4  # segment caches kept per scene folder, most recently used first
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,7 @@ def ensure_segments(store: SceneStore, cfg: SegmentConfig | None = None) -> np.n
         try:
             lab = np.load(path, allow_pickle=False)
             if lab.shape == (len(cloud),) and lab.dtype == np.int32:
+                mark_used(path)
                 return lab
         except (OSError, ValueError):
             pass  # a corrupt cache entry is rebuilt
@@ -142,6 +144,7 @@ def ensure_segments(store: SceneStore, cfg: SegmentConfig | None = None) -> np.n
                 np.save(fh, lab)
     except OSError:
         pass
+    prune_cache(path.parent, "segments-*.npy", SEGMENT_CACHE_KEEP)
     return lab
 
 
