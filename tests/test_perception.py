@@ -464,6 +464,12 @@ def test_label_cli(tmp_path, gt_scene, capsys, text):
     out = capsys.readouterr().out
     assert "annotations" in out and "detections" in out and "points" in out and "labels-" in out
     assert "region samples dropped" in out
+    rrd = tmp_path / "old.rrd"
+    rrd.write_bytes(b"an earlier recording")
+    assert main(["label", str(gt_scene), "--quiet", "--rerun", str(rrd)]) == 2   # refused before any labelling
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "old.rrd" in err and "--force" in err
+    assert rrd.read_bytes() == b"an earlier recording"
 
 
 def test_sample_kitchen_is_labelled_from_its_ground_truth(tmp_path, text):

@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", type=float, default=None,
                    help="simulated-perception noise scale of the annotations labeller (0 clean, 1 default, 2 harsh)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of frames, detections, labels")
-    p.add_argument("--force", action="store_true", help="recompute even when cached")
+    p.add_argument("--force", action="store_true", help="recompute even when cached; replace an existing --rerun file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -27,6 +27,10 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError("--noise must be >= 0")
     store = SceneStore(args.scene)
     config = load_config(args.config)
+    if args.rerun:
+        from ..io_utils import check_writable
+
+        check_writable(args.rerun, args.force)  # before any labelling
     ls = ensure_labels(store, labeler=args.labeler, config=config, noise=args.noise, progress=not args.quiet,
                        rerun_path=args.rerun, force=args.force)
     frames = len({d["frame"] for d in ls.detections})
