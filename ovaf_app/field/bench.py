@@ -6,8 +6,8 @@ intra-op thread), hashgrid_train_points_per_cpu_s_1thread (per process-CPU secon
 a shared machine), cpu_load_1min (the load the figures were measured under), field_kernels ("compiled" or
 "torch": which implementation ran, see ovaf_app/native), train_seconds_kitchen (default training of the sample
 kitchen until within 2 mIoU points of its final quality), kitchen_final_miou (the field alone: the curve scores
-the training's intermediate caches, which hold no observations), peak_rss_mb_pipeline, and field_curve_png
-(mIoU vs seconds).
+the training's intermediate caches, which hold no observations), kitchen_full_miou (the written field as queries
+use it: field averaged with the observations), peak_rss_mb_pipeline, and field_curve_png (mIoU vs seconds).
 Stages that do not exist yet in this build report a *_skipped key instead.
 """
 from __future__ import annotations
@@ -104,15 +104,18 @@ def kitchen_time_to_quality(out_dir: Path, scene_dir: Path | None = None, config
                 print(f"  step {step}: {seconds:.1f} s, mIoU {curve[-1][1]:.2f}", flush=True)
 
         t = time.perf_counter()
-        train_field(store, labels, Path(tmp) / "kitchen.ovaf", config or FieldConfig.preset("default"), device="cpu",
-                    progress=progress, eval_callback=on_eval)
+        field = train_field(store, labels, Path(tmp) / "kitchen.ovaf", config or FieldConfig.preset("default"),
+                            device="cpu", progress=progress, eval_callback=on_eval)
         total = time.perf_counter() - t
+        res = QueryEngine(store, field).run([q["text"] for q in queries])  # what `ovaf query` answers with
+        full = float(evaluate(store, res, queries)["mIoU"])
     final = curve[-1][1]
     reach = next(s for s, m in curve if m >= final - 2.0)
     png = out_dir / "field_time_to_quality.png"
     _plot(curve, png)
     return {"train_seconds_kitchen": round(reach, 2), "train_wall_seconds_kitchen": round(total, 2),
-            "kitchen_final_miou": round(final, 2), "peak_rss_mb_pipeline": round(peak_rss_mb(), 1),
+            "kitchen_final_miou": round(final, 2), "kitchen_full_miou": round(full, 2),
+            "peak_rss_mb_pipeline": round(peak_rss_mb(), 1),
             "field_curve": [[round(s, 2), round(m, 2)] for s, m in curve], "field_curve_png": str(png)}
 
 
