@@ -87,6 +87,33 @@ def test_evaluate_scene_means_in_percent(gt_store):
         evaluate(gt_store, results[:1], queries)
 
 
+def test_grasp_target_metric_checks_the_contact_point_lies_on_a_target_part(gt_store):
+    from ovaf_app.query.result import GraspTarget
+
+    pid, xyz = gt_store.gt_part_ids(), gt_store.cloud().xyz
+    n = len(pid)
+    handle, knife = np.flatnonzero(pid == 1), np.flatnonzero(pid == 3)
+    queries = [{"text": "pull the handle", "targets": [1]}] * 3 + [{"text": "no target computed", "targets": [1]}]
+
+    def answer(at):
+        r = _result(n, handle, [handle])
+        r.regions[0].target = GraspTarget(np.asarray(at, np.float64), np.array([0, 0, -1.0]), np.eye(4),
+                                          np.array([0, 0, 0, 1.0]), 0.05, 1.0, "a", "b", None)
+        return r
+
+    tol = 1.5 * gt_store.voxel
+    off = xyz[handle[0]] + np.array([0.0, 0.0, 0.6 * tol])          # within tolerance of a handle point
+    results = [answer(xyz[handle[len(handle) // 2]]), answer(off), answer(xyz[knife[0]]), _result(n, handle, [handle])]
+    rep = evaluate(gt_store, results, queries)
+    q = rep["queries"]
+    assert q[0]["target_hit"] and q[0]["target_distance"] == pytest.approx(0.0, abs=1e-6)
+    assert q[1]["target_hit"] and 0 < q[1]["target_distance"] <= tol
+    far = float(np.min(np.linalg.norm(xyz[handle] - xyz[knife[0]], axis=1)))
+    assert not q[2]["target_hit"] and q[2]["target_distance"] == pytest.approx(far, rel=1e-5) and far > tol
+    assert not q[3]["target_hit"] and q[3]["target_distance"] is None   # answered without a target: a miss
+    assert rep["target_accuracy"] == 0.5 and rep["target_distance_median"] == pytest.approx(q[1]["target_distance"])
+
+
 def test_eval_cli_on_oracle_field_and_table(tmp_path, gt_store, capsys):
     cache = oracle_cache(gt_store, load_text_encoder(None), noise=0.03)
     field = save_header_only_field(tmp_path / "f.ovaf", {"scene_fingerprint": gt_store.fingerprint})

@@ -111,7 +111,8 @@ def _screenshots(store, scene_dir: Path, field: Path, results, shots_dir: Path) 
 
 def _markdown(name: str, report: dict) -> str:
     s = report
-    lines = ["| scene | mIoU | mPrec | mRec | accuracy |", "|---|---|---|---|---|",
+    lines = ["| scene | mIoU | mPrec | mRec | accuracy | grasp targets on part |", "|---|---|---|---|---|---|",
              f"| {name} | {s.get('mIoU', float('nan')):.1f} | {s.get('mPrec', float('nan')):.1f} | "
-             f"{s.get('mRec', float('nan')):.1f} | {s.get('accuracy', float('nan')):.2f} |"]
+             f"{s.get('mRec', float('nan')):.1f} | {s.get('accuracy', float('nan')):.2f} | "
+             f"{s.get('target_accuracy', float('nan')):.2f} |"]
     return "\n".join(lines) + "\n"

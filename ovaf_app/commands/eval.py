@@ -71,10 +71,12 @@ def run(args: argparse.Namespace) -> int:
     results = engine.run([q["text"] for q in queries], threshold=args.threshold, top_k=args.top_k)
     report = evaluate(store, results, queries)
     for q in report["queries"]:
+        grasp = "on part " if q["target_hit"] else "off part"
         print(f"{'ok ' if q['correct'] else 'bad'} IoU {100 * q['iou']:5.1f}  P {100 * q['precision']:5.1f}  "
-              f"R {100 * q['recall']:5.1f}  {q['query']}")
+              f"R {100 * q['recall']:5.1f}  target {grasp}  {q['query']}")
     print(f"{store.name}: mIoU {report['mIoU']:.1f}  mPrec {report['mPrec']:.1f}  mRec {report['mRec']:.1f}  "
-          f"accuracy {report['accuracy']:.2f}  ({report['n_queries']} queries)")
+          f"accuracy {report['accuracy']:.2f}  targets on part {report['target_accuracy']:.2f}  "
+          f"({report['n_queries']} queries)")
     if args.json:
         write_json(args.json, report)
     return 0

@@ -222,19 +222,20 @@ def seed_spread(store: SceneStore, labels, queries: list[dict], fields: Path, ki
 
 def markdown_table(report: dict[str, Any]) -> str:
     scenes = [s["scene"] for s in report["scenes"]]
-    head = "| Method | " + " | ".join(f"{s} mIoU | {s} mPrec | {s} mRec | {s} Acc." for s in scenes) + " |"
-    sep = "|---|" + "---:|" * (4 * len(scenes))
+    head = "| Method | " + " | ".join(f"{s} mIoU | {s} mPrec | {s} mRec | {s} Acc. | {s} Grasp" for s in scenes) + " |"
+    sep = "|---|" + "---:|" * (5 * len(scenes))
     rows = [head, sep]
     methods = list(report["scenes"][0]["methods"]) if report["scenes"] else []
     for m in methods:
         cells = []
         for s in report["scenes"]:
             r = s["methods"].get(m)
-            cells += ([f"{r['mIoU']:.1f}", f"{r['mPrec']:.1f}", f"{r['mRec']:.1f}", f"{r['accuracy']:.2f}"]
-                      if r else ["-"] * 4)
+            cells += ([f"{r['mIoU']:.1f}", f"{r['mPrec']:.1f}", f"{r['mRec']:.1f}", f"{r['accuracy']:.2f}",
+                       f"{r['target_accuracy']:.2f}" if "target_accuracy" in r else "-"] if r else ["-"] * 5)
         rows.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
     lines = ["# ovaf benchmark", "", "mIoU / mPrec / mRec in percent, instruction accuracy 0..1 "
-             "(best region > 50 % on an acceptable part). Default simulated-perception noise.", "", *rows, ""]
+             "(best region > 50 % on an acceptable part), grasp: the best region's grasp target lies on an "
+             "acceptable part (within 1.5 voxels), 0..1. Default simulated-perception noise.", "", *rows, ""]
     spread = [s for s in report["scenes"] if s.get("seeds")]
     if spread:
         lines += ["## Seed spread of the full field", "",
