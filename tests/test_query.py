@@ -194,6 +194,35 @@ def test_grasp_target_approach_opposes_normal_and_quaternion_matches_pose(oracle
     assert t.affordance == "pull" and t.scenefun3d_label == "hook_pull"
 
 
+def test_contact_point_stays_on_the_heavier_of_two_parts_in_one_region():
+    from ovaf_app.query.grasp import weighted_geometric_median
+
+    # One region: a knob (4 x 4 cm, 100 points), a button pad 8 cm beside it (60 points) and the door between
+    # them, just above the threshold. The weighted mean falls on the door, the median on the knob.
+    kx, kz = np.meshgrid(np.linspace(0.48, 0.52, 10), np.linspace(0.73, 0.77, 10))
+    knob = np.stack([kx.ravel(), np.zeros(100), kz.ravel()], 1)
+    gx, gz = np.meshgrid(np.linspace(0.575, 0.59, 6), np.linspace(0.73, 0.775, 10))
+    pad = np.stack([gx.ravel(), np.zeros(60), gz.ravel()], 1)
+    dx, dz = np.meshgrid(np.arange(0.53, 0.57, 0.01), np.arange(0.72, 0.78, 0.01))
+    door = np.stack([dx.ravel(), np.zeros(dx.size), dz.ravel()], 1)
+    xyz = np.concatenate([knob, pad, door]).astype(np.float32)
+    scores = np.concatenate([np.full(len(knob) + len(pad), 0.8), np.full(len(door), 0.5001)]).astype(np.float32)
+    normals = np.tile([0.0, -1.0, 0.0], (len(xyz), 1)).astype(np.float32)
+    region = Region(np.arange(len(xyz)), 1.0, xyz.mean(0), xyz.max(0) - xyz.min(0))
+    w = scores.astype(np.float64) - 0.5
+    mean = (xyz * w[:, None]).sum(0) / w.sum()
+    assert np.argmin(((xyz - mean) ** 2).sum(1)) >= len(knob) + len(pad)  # the mean's nearest point: the door
+    t = grasp_target(region, xyz, normals, scores, 0.5, None)
+    assert np.min(np.abs(knob - t.position).sum(1)) < 1e-6                  # the median's: on the knob
+    # It minimises the weighted sum of distances (reference: the mean, every input point, small steps around it).
+    rng = np.random.default_rng(0)
+    p, w = rng.normal(size=(500, 3)) * [1.0, 0.3, 0.1], rng.uniform(0.1, 1.0, 500)
+    cost = lambda c: float((w * np.linalg.norm(p - c, axis=1)).sum())
+    c = weighted_geometric_median(p, w)
+    assert cost(c) <= cost((p * w[:, None]).sum(0) / w.sum()) and cost(c) <= min(cost(q) for q in p)
+    assert cost(c) <= min(cost(c + d) for d in np.r_[np.eye(3), -np.eye(3)] * 1e-3) + 1e-6
+
+
 # --- engine on the oracle --------------------------------------------------------------------------
 def test_engine_oracle_end_to_end(oracle, engine):
     store, _, _ = oracle

@@ -6,6 +6,11 @@ Axis convention (also written into every targets file, see AXIS_CONVENTION):
   (the gripper travels along +z into the surface, i.e. against the outward surface normal).
   The origin is the contact point on the surface. `quaternion_xyzw` is the pose's rotation, scalar last.
 Normals in cloud.ply face the cameras that saw the surface, so -normal approaches from the observed side.
+The contact point is the region point nearest the region's score-weighted geometric median (weights = score
+above the threshold). The weighted mean, used before, of a region that spans two parts (a microwave handle with
+the buttons beside it) lies between them, off both; the median stays on the heavier part, and is as central on
+a single part (sample scenes, targets on small parts: median 0.9 cm from the part's centre either way). A thin
+part (a bar) beside a heavy compact neighbour can still pull it off: the bar resists little across its axis.
 The closing direction is the region's thinnest in-plane axis (a handle is closed across, not along).
 The target's score is the region's mean similarity.
 """
@@ -26,6 +31,9 @@ AXIS_CONVENTION = (
 
 WIDTH_CLEARANCE = 0.01   # metres added to the region's extent along the closing axis
 MIN_WIDTH, MAX_WIDTH = 0.005, 0.12
+MEDIAN_SAMPLE = 4096      # region points the geometric median iterates over (an even stride of larger regions)
+MEDIAN_ITERATIONS = 64
+MEDIAN_TOLERANCE = 1e-4   # metres: Weiszfeld's iteration stops once a step moves less than this
 
 
 @dataclass
@@ -93,6 +101,23 @@ def pose_from_axes(position: np.ndarray, approach: np.ndarray, closing: np.ndarr
     return T
 
 
+def weighted_geometric_median(p: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """argmin_c sum_i w_i |p_i - c| by Weiszfeld's iteration from the weighted mean, over at most MEDIAN_SAMPLE
+    evenly strided points (the contact is a voxel-spaced cloud point: the sample's median is close enough)."""
+    if len(p) > MEDIAN_SAMPLE:
+        keep = np.linspace(0, len(p) - 1, MEDIAN_SAMPLE).astype(np.int64)
+        p, w = p[keep], w[keep]
+    c = (p * w[:, None]).sum(0) / w.sum()
+    for _ in range(MEDIAN_ITERATIONS):
+        k = w / np.maximum(np.sqrt(((p - c) ** 2).sum(1)), 1e-9)  # a point at c just pulls hard: stays near it
+        step = (p * k[:, None]).sum(0) / k.sum()
+        moved = float(np.sqrt(((step - c) ** 2).sum()))
+        c = step
+        if moved < MEDIAN_TOLERANCE:
+            break
+    return c
+
+
 def grasp_target(region: Region, xyz: np.ndarray, normals: np.ndarray, scores: np.ndarray, threshold: float,
                  views: FrameViews | None, affordance: str = "", scenefun3d_label: str = "",
                  radius: float = 0.03) -> GraspTarget:
@@ -100,7 +125,7 @@ def grasp_target(region: Region, xyz: np.ndarray, normals: np.ndarray, scores: n
     idx = region.point_indices
     p = np.asarray(xyz[idx], np.float64)
     w = np.maximum(np.nan_to_num(np.asarray(scores[idx], np.float64), nan=threshold) - threshold, 0.0) + 1e-6
-    centre = (p * w[:, None]).sum(0) / w.sum()
+    centre = weighted_geometric_median(p, w)
     ci = int(np.argmin(((p - centre) ** 2).sum(1)))
     contact = p[ci]
     near = ((p - contact) ** 2).sum(1) <= (2 * radius) ** 2
