@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
 from scipy.spatial import cKDTree
 
 from ..errors import OvafError

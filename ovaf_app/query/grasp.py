@@ -7,8 +7,8 @@ Axis convention (also written into every targets file, see AXIS_CONVENTION):
   The origin is the contact point on the surface. `quaternion_xyzw` is the pose's rotation, scalar last.
 Normals in cloud.ply face the cameras that saw the surface, so -normal approaches from the observed side.
 The contact point is the region point nearest the region's score-weighted geometric median (weights = score
-above the threshold). The weighted mean, used before, of a region that spans two parts (a microwave handle with
-the buttons beside it) lies between them, off both; the median stays on the heavier part, and is as central on
+above the threshold). The weighted mean of a region that spans two parts (a microwave handle with the buttons
+beside it) lies between them, off both; the median stays on the heavier part, and is as central as the mean on
 a single part (sample scenes, targets on small parts: median 0.9 cm from the part's centre either way). A thin
 part (a bar) beside a heavy compact neighbour can still pull it off: the bar resists little across its axis.
 The closing direction is the region's thinnest in-plane axis (a handle is closed across, not along).
