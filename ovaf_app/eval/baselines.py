@@ -12,13 +12,14 @@ from __future__ import annotations
 from ..field.features import FeatureCache
 from ..field.observed import observed_heads
 from ..perception.labelset import LabelSet
+from ..perception.refine import MATCH_VOXELS
 from ..scene.store import SceneStore
 
 
 def fusion_cache(store: SceneStore, labels: LabelSet, max_dist: float | None = None, object_only: bool = False,
                  rank: int | None = 32) -> FeatureCache:
     """The fusion baseline's FeatureCache on `store`'s cloud (visual head only when object_only)."""
-    heads = observed_heads(store.cloud().xyz, labels, max_dist or 2.0 * store.voxel,
+    heads = observed_heads(store.cloud().xyz, labels, max_dist or MATCH_VOXELS * store.voxel,
                            ("visual",) if object_only else ("visual", "affordance"), rank)
     meta = {"scene_fingerprint": store.fingerprint, "text_encoder": labels.meta.get("text_encoder"),
             "visual_encoder": labels.meta.get("visual_encoder"),

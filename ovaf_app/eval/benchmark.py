@@ -168,7 +168,8 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
             fp = ensure_field(store, labels_n, fields / f"{kind}-{preset}-full-noise{level:g}.ovaf", "full", preset, progress)
             row["full"] = evaluate_engine(QueryEngine(store, fp), store, queries)[0]["mIoU"]
         fused = fusion_cache(store, labels_n)
-        for m, options in (("fusion", {}), ("fusion_no_segment_prior", {"smoothing": 0.0})):
+        for m in ("fusion", "fusion_no_segment_prior"):
+            options = ENGINE_ABLATIONS[m][1] if m in ENGINE_ABLATIONS else {}
             row[m] = evaluate_engine(QueryEngine.from_cache(store, fused, **options), store, queries)[0]["mIoU"]
         curve.append(row)
         _log(f"{kind}: noise {level:g}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k != "noise"), progress)

@@ -1,8 +1,8 @@
 """The labels themselves on the cloud: per point and head, the mean embedding of the label samples that landed on it.
 
-Each LabelSet sample goes to its nearest cloud point within `max_dist` (default two voxels); affordance head =
-mean aff_emb[aff_id] (background included), visual head = mean det_emb[det_id] over samples inside a detection.
-Points no sample reached get zero rows. This is the training-free 2D-to-3D fusion of ConceptFusion / OpenScene
+Each LabelSet sample goes to its nearest cloud point within `max_dist` (callers pass perception.refine's
+MATCH_VOXELS voxels); affordance head = mean aff_emb[aff_id] (background included), visual head = mean
+det_emb[det_id] over samples inside a detection. Points no sample reached get zero rows. This is the training-free 2D-to-3D fusion of ConceptFusion / OpenScene
 (the benchmark's baseline, eval/baselines.py), and training stores it beside the field's features as the
 "observed" heads: the query engine averages the field's cosine with the observations' (query/engine.py).
 """

@@ -31,6 +31,7 @@ from ..device import resolve_device
 from ..errors import InputError
 from ..runtime import frozen_gc, keep_freed_memory
 from ..perception.labelset import LabelSet
+from ..perception.refine import MATCH_VOXELS
 from .config import FieldConfig
 from .features import FeatureCache, HeadFeatures, basis_from_gram, features_path_for
 from .hashgrid import SparseRowAdam
@@ -337,7 +338,7 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
         ema.copy_to(model)  # the field is the averaged weights
     cache = compute_features(model, cloud_xyz, meta, cfg)
     voxel = store.voxel if store is not None else 0.01
-    observed = observed_heads(cloud_xyz, labels, 2.0 * voxel, model.heads, cfg.feature_rank)
+    observed = observed_heads(cloud_xyz, labels, MATCH_VOXELS * voxel, model.heads, cfg.feature_rank)
     # Written with the observations (`observed` in its meta: caches from before lack them and answer with the
     # field alone); the eval callback sees the field alone at every step, the last one included.
     FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in observed.items()}},

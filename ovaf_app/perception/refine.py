@@ -18,6 +18,9 @@ import numpy as np
 from .labelset import BACKGROUND_ID, LabelSet
 
 
+MATCH_VOXELS = 2.0  # a label sample lands on the nearest cloud point within this many voxels (refine, observations)
+
+
 def cloud_indices(cloud_xyz: np.ndarray, xyz: np.ndarray, max_dist: float) -> np.ndarray:
     """Index of the nearest cloud point of each row of `xyz` within `max_dist` metres, else -1."""
     from scipy.spatial import cKDTree
@@ -75,7 +78,7 @@ def refine_labels(store, labels: LabelSet, share: float, min_owned: int) -> Labe
     if share <= 0 or len(labels) == 0:
         return labels
     cloud = store.cloud()
-    point = cloud_indices(cloud.xyz, labels.xyz, 2.0 * store.voxel)
+    point = cloud_indices(cloud.xyz, labels.xyz, MATCH_VOXELS * store.voxel)
     out, stats = drop_halo(labels, point, ensure_segments(store), share, min_owned)
     out.meta = {**labels.meta, "halo": stats}
     return out

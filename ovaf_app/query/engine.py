@@ -379,6 +379,7 @@ class QueryEngine:
 def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:
     """The cache with each head's observations (if stored) appended as extra columns, and the per-column weights
     (1 - weight for the field's, weight for the observations'); observation heads never stay heads of their own.
+    (For the field alone, weight 0, `_init` drops the observation heads before smoothing, so none reach here.)
 
     With unit rows in both blocks, [(1 - w) B_f^T q, w B_o^T q] . [c_f, c_o] = (1 - w) cos_f + w cos_o."""
     heads: dict[str, HeadFeatures] = {}
@@ -388,7 +389,7 @@ def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache
             continue
         ob = cache.heads.get(observed_name(h))
         usable = ob is not None and ob.basis.shape[0] == hf.basis.shape[0] and ob.coef.shape[0] == hf.coef.shape[0]
-        if not usable or weight <= 0:
+        if not usable:
             heads[h] = hf
             continue
         heads[h] = HeadFeatures(torch.cat([hf.basis, ob.basis], 1).contiguous(),
