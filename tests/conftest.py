@@ -8,7 +8,18 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
+import atexit
+import shutil
+import tempfile
 from pathlib import Path
+
+# Every cache and home folder of a run lives in one temporary folder, never the user's ~/.cache/ovaf or the
+# checkout's sample_scenes/ and models/ (subprocesses inherit these). The compiled kernels' build cache
+# ($OVAF_NATIVE_DIR, default ~/.cache/ovaf/native) stays shared: it is keyed by sources, flags and CPU.
+_RUN_TMP = Path(tempfile.mkdtemp(prefix="ovaf-tests-"))
+os.environ["OVAF_CACHE"] = str(_RUN_TMP / "cache")
+os.environ["OVAF_HOME"] = str(_RUN_TMP / "home")
+atexit.register(shutil.rmtree, _RUN_TMP, ignore_errors=True)
 
 import numpy as np
 import pytest
@@ -61,3 +72,25 @@ def rrd_contents(path) -> dict[str, set[str]]:
     for m in re.finditer(r"Chunk\(\w+\) with \d+ rows \([^)]*\) - (\S+) - data columns: \[([^\]]*)\]", proc.stdout):
         out.setdefault(m.group(1), set()).update(m.group(2).split())
     return out
+
+
+@pytest.fixture(scope="session")
+def trained_kitchen(tmp_path_factory) -> tuple[Path, Path]:
+    """(scene folder, field file): a small synthetic kitchen (16 frames at 192x144) with a field really trained on
+    it in this run (the tiny preset, a few seconds), shared by the app tests (query, eval, render, GUI)."""
+    from ovaf_app.cli import main as cli_main
+
+    root = tmp_path_factory.mktemp("trained-kitchen")
+    scene, field = root / "kitchen", root / "kitchen.ovaf"
+    old = {k: os.environ.get(k) for k in ("OVAF_SYNTHETIC_FRAMES", "OVAF_SYNTHETIC_WIDTH")}
+    os.environ.update(OVAF_SYNTHETIC_FRAMES="16", OVAF_SYNTHETIC_WIDTH="192")
+    try:
+        assert cli_main(["ingest", "--synthetic", "kitchen", "--seed", "0", "--out", str(scene)]) == 0
+        assert cli_main(["train", str(scene), "--out", str(field), "--preset", "tiny", "--quiet"]) == 0
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return scene, field

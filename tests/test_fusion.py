@@ -131,3 +131,26 @@ def test_loader_failure_leaves_nothing(tmp_path):
     with pytest.raises(ValueError):
         write_scene(scene, tmp_path / "s", FusionConfig(voxel=0.05))
     assert list(tmp_path.iterdir()) == []
+
+
+def room_colour(p: np.ndarray) -> np.ndarray:
+    """The colour capture_fixtures.render paints at world points p (n, 3)."""
+    return np.clip(np.stack([128 + 100 * np.sin(4 * p[:, 0]), 128 + 100 * np.sin(4 * p[:, 1] + 1),
+                             128 + 100 * np.sin(4 * p[:, 2] + 2)], -1), 0, 255)
+
+
+@pytest.mark.parametrize("pool", [True, False])
+def test_fused_colours_are_the_colours_the_frames_saw_at_each_point(rm, pool):
+    """Depth at 80x60, colour at 160x120 (own intrinsics): every fused point's colour is what the colour images
+    show at that world point, so a mirrored, transposed or depth-scaled colour lookup is caught."""
+    dsize, csize = (80, 60), (160, 120)
+    Kd, Kc = K_of(*dsize), K_of(*csize)
+    frames = []
+    for i, c2w in enumerate(default_poses(3)):
+        depth, _ = render(rm, Kd, *dsize, c2w)
+        _, rgb = render(rm, Kc, *csize, c2w)
+        frames.append(Frame(i, rgb, depth, c2w, Intrinsics.from_matrix(Kc, *csize), Intrinsics.from_matrix(Kd, *dsize)))
+    cloud = fuse_frames(frames, FusionConfig(voxel=0.03, pool=pool))
+    err = np.abs(cloud.rgb.astype(float) - room_colour(cloud.xyz))
+    # Voxel averaging over a 3 cm cell moves the smooth colour by a few levels; a wrong pixel by tens.
+    assert np.median(err) < 4 and np.percentile(err, 90) < 12

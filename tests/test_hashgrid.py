@@ -199,22 +199,3 @@ def test_cuda_encoding_equals_cpu():
     ga, = torch.autograd.grad((g(x) * wts).sum(), g.table)
     gb, = torch.autograd.grad((gc(x.cuda()) * wts.cuda()).sum(), gc.table)
     torch.testing.assert_close(gb.to_dense().cpu(), ga.to_dense(), rtol=1e-4, atol=1e-5)
-
-
-def test_kernel_table_gradient_does_not_depend_on_the_thread_count():
-    if native.kernels() is None:
-        pytest.skip("compiled kernels unavailable")
-    g = make_grid(features=4, levels=6, finest_resolution=60)
-    x = points(3000, seed=7)
-    wts = torch.randn(len(x), g.out_dim, generator=torch.Generator().manual_seed(8))
-    old = torch.get_num_threads()
-    grads = []
-    try:
-        for threads in (1, 2, 1, 2):
-            torch.set_num_threads(threads)
-            gr, = torch.autograd.grad((g(x) * wts).sum(), g.table)
-            grads.append((gr._indices().clone(), gr._values().clone()))
-    finally:
-        torch.set_num_threads(old)
-    for rows, vals in grads[1:]:
-        assert torch.equal(rows, grads[0][0]) and torch.equal(vals, grads[0][1])  # bit-identical sums

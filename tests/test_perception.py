@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
@@ -308,13 +307,13 @@ def test_annotation_labeler_default_noise_is_realistic_and_seeded(gt_scene, text
 
 
 # --- LabelSet build, caching ----------------------------------------------------------------------
-def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path):
-    from ovaf_app.perception.pipeline import ensure_labels
+def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path, monkeypatch):
+    from ovaf_app.perception import pipeline
+    from ovaf_app.perception.pipeline import cache_path, ensure_labels
 
     store = SceneStore(gt_scene)
-    t0 = time.perf_counter()
+    before = set((gt_scene / "cache").glob("labels-*.npz"))
     ls = ensure_labels(store, "auto", config={"build": {"target_points": 20_000}}, progress=False)
-    t_first = time.perf_counter() - t0
     assert ls.meta["labeler"] == "annotations" and ls.meta["scene_fingerprint"] == store.fingerprint
     assert ls.meta["visual_encoder"] == "text:all-MiniLM-L6-v2" and ls.meta["text_encoder"] == "all-MiniLM-L6-v2"
     assert 5_000 < len(ls) <= 21_000 and ls.aff_texts[0] == BACKGROUND_TEXT
@@ -335,16 +334,21 @@ def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path):
     np.testing.assert_array_equal(back.xyz, ls.xyz)
     np.testing.assert_array_equal(back.det_aff_emb, ls.det_aff_emb)
     assert back.aff_texts == ls.aff_texts and back.meta == ls.meta
-    # Cached: a second call loads the same content fast; a config change gives a new hash.
-    caches = list((gt_scene / "cache").glob("labels-*.npz"))
-    assert len(caches) == 1 and ls.meta["config_hash"] in caches[0].name
-    t0 = time.perf_counter()
-    again = ensure_labels(store, "auto", config={"build": {"target_points": 20_000}}, progress=False)
-    assert time.perf_counter() - t0 < max(0.5, t_first / 3)
+    # Cached under its key: a second call loads it without labelling again; a config change gives a new hash.
+    mine = cache_path(store, ls.meta["config_hash"])
+    assert mine.is_file() and set((gt_scene / "cache").glob("labels-*.npz")) <= before | {mine}
+
+    def no_build(*a, **k):
+        raise AssertionError("labelled again although the cache holds this key")
+
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "build_labelset", no_build)
+        again = ensure_labels(store, "auto", config={"build": {"target_points": 20_000}}, progress=False)
     np.testing.assert_array_equal(again.aff_id, ls.aff_id)
+    assert again.meta == ls.meta
     other = ensure_labels(store, "annotations", config={"build": {"target_points": 20_000}}, noise=0.5, progress=False)
     assert other.meta["config_hash"] != ls.meta["config_hash"]
-    assert len(list((gt_scene / "cache").glob("labels-*.npz"))) == 2
+    assert cache_path(store, other.meta["config_hash"]).is_file() and mine.is_file()
 
 
 def test_label_caches_of_other_keys_are_pruned_least_recently_used_first(gt_scene, monkeypatch):

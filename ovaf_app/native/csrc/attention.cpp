@@ -8,8 +8,8 @@
 //   a_h  = softmax_j(s_hj),  U[n, h] = sum_j a_hj tok_j.
 // The projections around it are dense matmuls done by torch; this fuses what is left (the neighbour
 // projection, token assembly, scores, softmax, weighted sum) so no (N, K, D), (N, S, D) or (N, S, H)
-// temporaries are made. The backward also sums the pos and W gradients over points (per-thread partials
-// merged in thread order: deterministic for a given thread count).
+// temporaries are made. The backward also sums the pos and W gradients over points (partials per fixed
+// chunk of points merged in chunk order: the same sums whatever the thread count).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
@@ -18,6 +18,8 @@
 #include <vector>
 
 namespace {
+
+constexpr int64_t kChunk = 1024;  // points per partial sum of the backward's pos / W gradients
 
 void check(const at::Tensor& t, int64_t dim, const char* name) {
   TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kFloat && t.dim() == dim && t.is_contiguous(),
@@ -140,9 +142,10 @@ std::vector<at::Tensor> attention_backward(at::Tensor gU, at::Tensor t0, at::Ten
   float *DT0 = dt0.data_ptr<float>(), *DR = dR.data_ptr<float>();
   float* DNB = want_dnb ? dnb.data_ptr<float>() : nullptr;
   float* DHE = has_he ? dhe.data_ptr<float>() : nullptr;
-  // Fixed chunks per thread slot, so the pos / W sums are added in the same order every call.
-  const int64_t T = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N));
-  const int64_t chunk = (N + T - 1) / T;
+  // Fixed chunks of kChunk points (not one per thread), so the pos / W sums are added in the same order
+  // whatever the thread count.
+  const int64_t chunk = kChunk;
+  const int64_t T = std::max<int64_t>(1, (N + chunk - 1) / chunk);
   const int64_t wsize = D * E;
   std::vector<float> part_pos(T * K * D, 0.0f), part_w(T * wsize, 0.0f);
   at::parallel_for(0, T, 1, [&](int64_t tb, int64_t te) {

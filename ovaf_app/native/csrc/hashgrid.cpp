@@ -410,6 +410,7 @@ std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double 
 // scores.cpp
 at::Tensor half_matvec(at::Tensor coef, at::Tensor queries);
 bool half_matvec_vectorised(int64_t k);
+std::string vector_isa();
 std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 
 // segments.cpp
@@ -425,6 +426,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sparse_adam_", &sparse_adam_, "fused lazy Adam on unique rows (CPU)");
   m.def("half_matvec", &half_matvec, "float16 coefficients times float32 queries, (n, m) float32 (CPU)");
   m.def("half_matvec_vectorised", &half_matvec_vectorised, "whether half_matvec has a vector path for rows of k coefficients");
+  m.def("vector_isa", &vector_isa, "the vector path this build compiled: avx512, avx2 or portable");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
   m.def("segment_components", &segment_components, "components of the kNN segmentation graph (CPU)");
 }

@@ -7,8 +7,8 @@
 // Every exponential is E = exp(S - s) (S <= s since cos <= 1; the caller keeps s <= 40 so E never
 // underflows), computed once with a vectorisable exp; rows, columns and gradients are sums and ratios
 // of E. The forward also returns dloss/dcos and dloss/ds (as a fused cross-entropy does), so the
-// backward only scales them. Column sums use per-thread partials merged in thread order (deterministic
-// for a given thread count).
+// backward only scales them. Column sums use partials per fixed chunk of rows merged in chunk order (the
+// same sums whatever the thread count).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
@@ -19,6 +19,8 @@
 #include <vector>
 
 namespace {
+
+constexpr int64_t kChunk = 1024;  // rows per partial column sum
 
 // exp(x) for x in [-87, 0] (Cephes' expf polynomial, ~1 ulp), written so loops over it vectorise.
 inline float exp_neg(float x) {
@@ -65,8 +67,10 @@ std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double 
   float* __restrict__ E = G.data_ptr<float>();  // E first, overwritten by the gradient row by row
   std::vector<float> row(n), eown(n);
   // Column sums of E over points of other labels (= all points minus the label's own points).
-  const int64_t T = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n));
-  const int64_t chunk = (n + T - 1) / T;
+  // Fixed chunks of kChunk rows (not one per thread): partial sums merge in chunk order, so the result does
+  // not depend on the thread count.
+  const int64_t chunk = kChunk;
+  const int64_t T = std::max<int64_t>(1, (n + chunk - 1) / chunk);
   std::vector<float> part(T * U, 0.0f), own(T * U, 0.0f);
   at::parallel_for(0, T, 1, [&](int64_t tb, int64_t te) {
     std::vector<float> cnt(count);  // this thread's copy: the own label's entry is set to 1 per row

@@ -10,9 +10,11 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <string>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -94,15 +96,25 @@ void rows_vec(const uint16_t* __restrict__ C, const float* __restrict__ Q, float
   int64_t i = a;
 #if defined(__AVX512F__)
   if (m == 1) {  // the interactive case: blocks of 16 rows, one tree sum per block
-    for (; i + 16 <= b; i += 16) {
+    // Blocks sit at multiples of 16 of the global row index, so row i is always lane i % 16 of its block
+    // whatever range [a, b) a thread was given: its sum's rounding never depends on the thread count.
+    for (int64_t base = a - a % 16; base < b; base += 16) {
+      const int64_t lo = std::max(a, base), hi = std::min(b, base + 16);
       __m512 acc[16];
       for (int r = 0; r < 16; ++r) {
+        const int64_t row = base + r;
+        if (row < lo || row >= hi) {
+          acc[r] = _mm512_setzero_ps();
+          continue;
+        }
         Vec x[NC];
-        for (int c = 0; c < NC; ++c) x[c] = load_half(C + (i + r) * k + c * L);
+        for (int c = 0; c < NC; ++c) x[c] = load_half(C + row * k + c * L);
         acc[r] = row_products<NC>(x, Q);
       }
-      _mm512_storeu_ps(O + i, sum16(acc));
+      const __mmask16 keep = static_cast<__mmask16>(((1u << (hi - base)) - 1u) & ~((1u << (lo - base)) - 1u));
+      _mm512_mask_storeu_ps(O + base, keep, sum16(acc));
     }
+    return;
   }
 #endif
   for (; i < b; ++i) {
@@ -155,6 +167,17 @@ void matvec_rows(const uint16_t* __restrict__ C, const float* __restrict__ Q, fl
 // so callers should not prefer the kernel.
 bool half_matvec_vectorised(int64_t k) {
   return with_vector_width(k, [](auto) {});
+}
+
+// The vector path this build compiled: "avx512", "avx2" or "portable" (scalar loops only).
+std::string vector_isa() {
+#if defined(__AVX512F__)
+  return "avx512";
+#elif defined(OVAF_VEC)
+  return "avx2";
+#else
+  return "portable";
+#endif
 }
 
 // coef: (n, k) float16, contiguous; queries: (m, k) float32. -> (n, m) float32 cosines C Q^T.

@@ -1,0 +1,61 @@
+"""Every instruction-set build the compiler can produce for this CPU passes the kernel tests: the build selected by
+$OVAF_NATIVE_ISA is compared with the tensor references (test_kernels.py, test_hashgrid.py) and across thread counts
+(test_kernel_threads.py) in a subprocess, so an AVX-512 machine still exercises the AVX2 and portable paths and an
+AVX2-only one the portable path. The main run covers the default (`native`) build."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ovaf_app import native
+
+ROOT = Path(__file__).resolve().parents[1]
+KERNEL_TESTS = ["tests/test_kernels.py", "tests/test_hashgrid.py", "tests/test_kernel_threads.py"]
+EXPECTED_VECTOR_PATH = {"portable": "portable", "x86-64-v3": "avx2", "x86-64-v4": "avx512"}
+SELF_CHECK = "test_the_loaded_build_is_the_selected_one"
+OTHER_ISAS = [isa for isa in native.ISA_FLAGS if isa != native.DEFAULT_ISA]
+
+
+def expected_native_vector_path() -> str:
+    have = native.cpu_flags()
+    if "avx512f" in have:
+        return "avx512"
+    return "avx2" if {"avx2", "fma", "f16c"} <= have else "portable"
+
+
+def test_the_loaded_build_is_the_selected_one():
+    """What the other ISA runs rely on: $OVAF_NATIVE_ISA really selects the build, and its vector path is the
+    instruction set it names (so a subprocess run tests what it says it tests)."""
+    kern = native.kernels()
+    if kern is None:
+        assert "OVAF_NATIVE_ISA" not in os.environ, "the selected ISA build failed: its kernels are unavailable"
+        pytest.skip("compiled kernels unavailable")
+    isa = native.loaded_isa()
+    assert isa in (native.selected_isa(), "portable")
+    expected = EXPECTED_VECTOR_PATH.get(isa) or expected_native_vector_path()
+    assert kern.vector_isa() == expected
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+@pytest.mark.parametrize("isa", OTHER_ISAS)
+def test_isa_build_passes_the_kernel_tests(isa):
+    if os.environ.get("OVAF_NATIVE_ISA", native.DEFAULT_ISA) != native.DEFAULT_ISA:
+        pytest.skip("already running inside an ISA run")
+    if not native.enabled() or (shutil.which("c++") is None and shutil.which("g++") is None):
+        pytest.skip("no C++ compiler or kernels switched off")
+    if isa not in native.runnable_isas():
+        pytest.skip(f"this CPU cannot run {isa} code (flags missing: "
+                    f"{sorted(set(native.ISA_NEEDS.get(isa, ())) - native.cpu_flags())})")
+    env = {**os.environ, "OVAF_NATIVE_ISA": isa}
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-p", "no:randomly",
+                           *KERNEL_TESTS, f"{Path(__file__).relative_to(ROOT)}::{SELF_CHECK}"], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=1400)
+    tail = (proc.stdout + proc.stderr)[-3000:]
+    assert proc.returncode == 0, tail
+    assert " passed" in proc.stdout and " failed" not in proc.stdout, tail
