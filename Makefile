@@ -28,8 +28,13 @@ $(STAMP): pyproject.toml packaging/constraints.txt packaging/apt-packages.txt
 demo: setup
 	$(XRUN) $(VPY) app.py demo --out $(OUT)
 
+# Tests run in a random order (pytest-randomly); the seed is printed so a failure can be replayed with
+# `make test SEED=N`.
+SEED ?= $(shell od -An -N2 -tu2 /dev/urandom | tr -d ' ')
+
 test: setup
-	$(XRUN) $(VPY) -m pytest -q -ra
+	@echo "test order: --randomly-seed=$(SEED) (replay: make test SEED=$(SEED))"
+	$(XRUN) $(VPY) -m pytest -q -ra -p randomly --randomly-seed=$(SEED)
 
 bench: setup
 	$(VPY) app.py bench --json $(OUT)/bench.json

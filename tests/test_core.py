@@ -180,7 +180,7 @@ def test_cli_bad_numbers_are_refused_before_any_work(tmp_path, capsys, argv, mes
 
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "app.py"), "ingest", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
 
@@ -191,9 +191,10 @@ def test_cli_threads_option_sets_torch_threads_and_rejects_zero(tmp_path):
             "rc = main(['--threads', '1', 'ingest', sys.argv[1], '--out', sys.argv[2]]); "
             "print(rc, torch.get_num_threads())")
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "nope"), str(tmp_path / "o")], cwd=ROOT,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=120)
     assert proc.stdout.split() == ["2", "1"], proc.stderr
-    bad = subprocess.run([sys.executable, str(ROOT / "app.py"), "--threads", "0", "bench"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, str(ROOT / "app.py"), "--threads", "0", "bench"], capture_output=True, text=True,
+                         timeout=120)
     assert bad.returncode == 2 and "--threads" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -291,7 +291,7 @@ def test_config_captures_output_relevant_settings(tiny):
     b = models.ModelLabeler(_config(tiny, thresholds={"detection": 0.3})).config()
     c = models.ModelLabeler(_config(tiny, device="cpu", batch_sizes={"frames": 1})).config()
     assert a != b and a == c
-    assert json.dumps(a, sort_keys=True)  # hashable as JSON
+    assert json.loads(json.dumps(a, sort_keys=True)) == a  # hashable as JSON, nothing lost on the way
     assert a["detector"] == tiny["owl2"] and a["vocabulary"] == VOCAB
     with pytest.raises(OvafError, match="thresholds"):
         models.ModelLabeler(_config(tiny, thresholds={"detectoin": 0.3}))

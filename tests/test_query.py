@@ -341,9 +341,18 @@ def test_exports_round_trip_and_refuse_overwrite(tmp_path, oracle, engine):
 
     g = np.load(export.write_graspnet_npy(tmp_path / "g.npy", res))
     assert g.shape == (sum(len(r.targets) for r in res), 17)
-    R_gn = g[0, 4:13].reshape(3, 3)
-    np.testing.assert_allclose(R_gn[:, 0], res[0].targets[0].approach, atol=1e-9)  # GraspNet x = approach
-    np.testing.assert_allclose(g[0, 13:16], res[0].targets[0].position)
+    rows = [(r.target, rank) for q in res for rank, r in enumerate(q.regions) if r.target is not None]
+    assert len(rows) == len(g) > 1
+    for row, (t, rank) in zip(g, rows):
+        R_gn = row[4:13].reshape(3, 3)
+        np.testing.assert_allclose(R_gn.T @ R_gn, np.eye(3), atol=1e-9)      # a rotation ...
+        assert np.linalg.det(R_gn) == pytest.approx(1.0, abs=1e-9)           # ... not a reflection
+        pose = np.asarray(t.pose)
+        np.testing.assert_allclose(R_gn[:, 0], t.approach, atol=1e-9)        # GraspNet x = approach = our z
+        np.testing.assert_allclose(R_gn[:, 0], pose[:3, 2], atol=1e-9)
+        np.testing.assert_allclose(R_gn[:, 1], pose[:3, 0], atol=1e-9)       # GraspNet y = closing = our x
+        np.testing.assert_allclose(row[13:16], t.position)
+        assert row[0] == pytest.approx(t.score) and row[1] == pytest.approx(t.width) and row[16] == rank
 
     before = mask.read_text()
     with pytest.raises(OvafError, match="already exists"):
@@ -443,7 +452,7 @@ def test_cli_query_non_utf8_argv_subprocess(tmp_path, oracle):
     out = tmp_path / "o.json"
     cmd = [sys.executable.encode(), str(ROOT / "app.py").encode(), b"query", str(store.path).encode(), b"--field",
            str(field).encode(), b"--text", b"open the \xff\xfe fridge", b"--json", str(out).encode()]
-    proc = subprocess.run(cmd, capture_output=True)
+    proc = subprocess.run(cmd, capture_output=True, timeout=120)
     err = proc.stderr.decode("utf-8", "replace")
     assert proc.returncode == 2, err
     assert len(err.strip().splitlines()) == 1 and "UTF-8" in err and "Traceback" not in err

@@ -295,7 +295,8 @@ def test_cli_bad_captures_are_one_line_exit_2_nothing_written(tmp_path, rm):
         assert len(lines) == 1 and "Traceback" not in proc.stderr, (problem, proc.stderr)
         assert str(src.name) in lines[0] or str(src) in lines[0], (problem, lines[0])
         assert not out.exists(), problem
-        assert not [p for p in out.parent.glob(".*")] if out.parent.exists() else True, problem
+        # Nothing else either: no staging folder beside the output (the parent may not even exist).
+        assert not out.parent.exists() or not list(out.parent.iterdir()), (problem, list(out.parent.iterdir()))
 
 
 def test_cli_ingest_record3d_ok_with_a_corrupt_frame(tmp_path, rm):
