@@ -415,6 +415,53 @@ def test_balanced_sampling_gives_small_labels_a_larger_share():
     np.testing.assert_allclose(half, want, atol=0.015)
 
 
+def test_training_draws_its_batches_label_balanced(tmp_path, monkeypatch):
+    """train_field itself draws batches with the balanced probabilities (not only sampling_probs in isolation):
+    the rare blob label gets a share ~ count^(1 - sample_power), far above its share of the points."""
+    from ovaf_app.field import train as train_mod
+
+    labels = make_labels(3, 3000)
+    rare = np.flatnonzero(labels.aff_id == 2)[:40]  # blob 2 keeps 40 of its 1000 points: the rare label
+    labels = labels.rows(np.sort(np.concatenate([np.flatnonzero(labels.aff_id != 2), rare])))
+    store = make_store(tmp_path, labels)
+    drawn = []
+    real_step = train_mod.train_step
+
+    def spy(model, data, idx, cfg, optimisers):
+        drawn.append(idx.cpu().numpy().copy())
+        return real_step(model, data, idx, cfg, optimisers)
+
+    monkeypatch.setattr(train_mod, "train_step", spy)
+    aff = np.asarray(labels.aff_id)
+    counts = np.bincount(aff)
+    shares = {}
+    for power in (0.0, 0.5):
+        drawn.clear()
+        train_field(store, labels, tmp_path / f"p{power}.ovaf", tiny(max_steps=20, min_steps=20, sample_power=power),
+                    device="cpu", progress=False)
+        got = np.bincount(aff[np.concatenate(drawn)], minlength=len(counts)) / sum(len(d) for d in drawn)
+        shares[power] = got[2]
+    uniform = counts[2] / counts.sum()
+    balanced = counts[2] ** 0.5 / (counts[counts > 0] ** 0.5).sum()
+    assert abs(shares[0.0] - uniform) < 0.01 and abs(shares[0.5] - balanced) < 0.02 and balanced > 2 * uniform
+
+
+def test_training_stops_on_a_loss_plateau_but_not_before_min_steps(tmp_path):
+    """A relative-improvement tolerance no window meets (a 10^4-fold drop): every check after the first counts as a plateau, so
+    training stops after `patience` such checks (or at min_steps, whichever is later), well before max_steps."""
+    from ovaf_app.field.io import load_field
+
+    labels = make_labels(2, 600)
+    store = make_store(tmp_path, labels)
+    steps = {}
+    for min_steps in (10, 70):
+        cfg = tiny(max_steps=400, min_steps=min_steps, check_every=10, patience=2, plateau_tol=0.9999)
+        out = train_field(store, labels, tmp_path / f"m{min_steps}.ovaf", cfg, device="cpu", progress=False)
+        steps[min_steps] = load_field(out)[1]["steps"]
+    assert steps[10] == 30        # the first check sets the best; two checks without improvement end it
+    assert steps[70] == 70        # the plateau is reached at 30, but never stops before min_steps
+
+
 # --- field file -------------------------------------------------------------------------------------------
 def test_field_file_round_trip_and_mismatch_errors(trained, tmp_path):
     _, store, labels, out, _ = trained
