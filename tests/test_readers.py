@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture_fixtures import (make_record3d, make_scannet, make_scenefun3d, make_sevenscenes, room)
+from capture_fixtures import (K_of, make_record3d, make_scannet, make_scenefun3d, make_sevenscenes, render, room)
 from ovaf_app.errors import InputError
 from ovaf_app.scene.fusion import FusionConfig
 from ovaf_app.scene.model import Frame
@@ -173,12 +173,17 @@ def test_sevenscenes_invalid_depth_gravity_and_reprojection(tmp_path, rm):
     assert [f.index for f in frames] == [0, 10, 20]
     assert frames[0].depth[:4, :4].max() == 0  # 65535 = no depth
     assert reprojection_error(frames[0], frames[2]) < 0.01
+    # Metric depth: millimetres read as metres exactly (the rendered z-depth, to the 1 mm quantisation).
+    truth, _ = render(rm, K_of(96, 72), 96, 72, poses[0])
+    ok = (truth > 0) & (frames[0].depth > 0)
+    assert ok.mean() > 0.9 and np.abs(frames[0].depth[ok] - truth[ok]).max() <= 0.0006
     T = np.array(scene.transforms["gravity_align"])
     np.testing.assert_allclose(T[:3, :3] @ [0.0, 0.6, 0.8], [0, 0, -1], atol=1e-9)
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
     out = ingest_capture(path, tmp_path / "scene", fusion=FusionConfig(voxel=0.02), stride=2)
     store = SceneStore(out)
     assert len(store) == 2 and store.meta["transforms"]["gravity_align"] == scene.transforms["gravity_align"]
+    assert np.median(surface_distance(rm, store.cloud().xyz)) < 0.01  # fused in the capture's frame, to scale
     # Depth with 65535 markers is re-encoded (0 = invalid), not copied.
     assert store.load_frame(0).depth[:4, :4].max() == 0
 
