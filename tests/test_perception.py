@@ -521,3 +521,35 @@ def test_annotation_labeler_clip_crop_embeddings(gt_scene, text, tmp_path):
     embs = np.stack([d.visual_embedding for fl in out for d in fl.detections])
     assert embs.shape[1] == 8 and np.allclose(np.linalg.norm(embs, axis=1), 1, atol=1e-5)
     assert np.unique(embs.round(4), axis=0).shape[0] > 1  # crops differ, so do their embeddings
+
+
+def test_label_with_a_config_then_train_reuses_those_labels(tmp_path, monkeypatch):
+    """`label --config F --noise X` records its request beside the cache; a later `train` labels the same way, so it
+    loads that cache entry instead of relabelling with the defaults (which, offline with the models labeller's
+    local folders in F, would fail)."""
+    import json
+
+    from ovaf_app.cli import main
+    from ovaf_app.field.io import read_field_meta
+    from ovaf_app.perception import pipeline
+
+    scene = build_gt_scene(tmp_path / "s", n_frames=3, masks_2d=False)
+    cfg = tmp_path / "perception.json"
+    cfg.write_text(json.dumps({"build": {"target_points": 3000}}))
+    assert main(["label", str(scene), "--config", str(cfg), "--noise", "0.5", "--quiet"]) == 0
+    cached = set((scene / "cache").glob("labels-*.npz"))
+    assert len(cached) == 1 and json.loads(pipeline.settings_path(SceneStore(scene)).read_text())["noise"] == 0.5
+
+    def no_build(*a, **k):
+        raise AssertionError("train relabelled the scene although `label` had cached its labels")
+
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "build_labelset", no_build)
+        assert main(["train", str(scene), "--out", str(tmp_path / "f.ovaf"), "--preset", "tiny", "--max-steps", "3",
+                     "--quiet"]) == 0
+    assert set((scene / "cache").glob("labels-*.npz")) == cached
+    assert read_field_meta(tmp_path / "f.ovaf")["labels_hash"] in next(iter(cached)).name
+    # An explicit --labeler is a new request: the defaults (no config, default noise), so a new cache entry.
+    assert main(["train", str(scene), "--out", str(tmp_path / "g.ovaf"), "--preset", "tiny", "--max-steps", "3",
+                 "--labeler", "annotations", "--quiet"]) == 0
+    assert len(set((scene / "cache").glob("labels-*.npz")) - cached) == 1

@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..perception.pipeline import cache_path, ensure_labels, load_config
+    from ..perception.pipeline import cache_path, ensure_labels, load_config, save_label_settings
     from ..scene.store import SceneStore
 
     if args.noise is not None and not args.noise >= 0:
@@ -33,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.rerun, args.force)  # before any labelling
     ls = ensure_labels(store, labeler=args.labeler, config=config, noise=args.noise, progress=not args.quiet,
                        rerun_path=args.rerun, force=args.force)
+    save_label_settings(store, args.labeler, config, args.noise)  # `train` labels the same way: a cache hit
     frames = len({d["frame"] for d in ls.detections})
     objects = Counter(d["object"] for d in ls.detections)
     n_aff = len(ls.aff_texts) - 1

@@ -19,8 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default: auto)")
     p.add_argument("--resume", action="store_true", help="continue from FIELD.ovaf.ckpt if an earlier run stopped")
     p.add_argument("--force", action="store_true", help="replace an existing field file")
-    p.add_argument("--labeler", default="auto", choices=("auto", "annotations", "models"),
-                   help="where labels come from (default: annotations when the scene has ground truth)")
+    p.add_argument("--labeler", default=None, choices=("auto", "annotations", "models"),
+                   help="where labels come from (default: as the last `ovaf label` of the scene, with its --config "
+                        "and --noise; else annotations when the scene has ground truth, models otherwise)")
     p.add_argument("--max-steps", type=int, help="override the number of training steps")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -82,11 +83,10 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force and not (args.resume and checkpoint_path(out).is_file()):
         raise OvafError(f"{out}: already exists (use --force to replace it)")
     check_can_create(out)  # before labelling and training, not after them
-    try:
-        from ..perception.pipeline import ensure_labels
-    except ImportError:
-        raise OvafError("the perception stage (ovaf_app.perception.pipeline) is not available in this build") from None
-    labels = ensure_labels(store, labeler=args.labeler, progress=not args.quiet)
+    from ..perception.pipeline import ensure_labels, load_label_settings
+
+    settings = load_label_settings(store) if args.labeler is None else {"labeler": args.labeler}
+    labels = ensure_labels(store, **{"labeler": "auto", **settings}, progress=not args.quiet)
     hint = busy_machine_hint()
     if hint and not args.quiet:
         print(hint, file=sys.stderr)

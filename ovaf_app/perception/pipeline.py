@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError, OvafError
-from ..io_utils import mark_used, prune_cache, read_config_file
+from ..io_utils import mark_used, prune_cache, read_config_file, read_json, write_json
 from ..scene.store import SceneStore
 from .build import BuildConfig, build_labelset
 from .labelset import LabelSet
@@ -87,6 +87,33 @@ LABEL_CACHE_KEEP = 8
 
 def cache_path(store: SceneStore, h: str) -> Path:
     return store.path / "cache" / f"labels-{h}.npz"
+
+
+def settings_path(store: SceneStore) -> Path:
+    """Where `ovaf label` records how it labelled the scene (SCENE/cache/label-settings.json)."""
+    return store.path / "cache" / "label-settings.json"
+
+
+def save_label_settings(store: SceneStore, labeler: str, config: dict[str, Any], noise: float | None) -> Path:
+    """Record the labelling request of `ovaf label` beside its cache, so later stages (`train`) label the scene
+    the same way and so find the same cache entry: {"labeler", "config", "noise"}."""
+    path = settings_path(store)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, {"labeler": labeler, "config": config, "noise": noise})
+    return path
+
+
+def load_label_settings(store: SceneStore) -> dict[str, Any]:
+    """The recorded labelling request as ensure_labels keyword arguments ({} when `label` never ran)."""
+    path = settings_path(store)
+    if not path.is_file():
+        return {}
+    data = read_json(path)
+    if not (isinstance(data, dict) and isinstance(data.get("labeler"), str) and isinstance(data.get("config"), dict)
+            and (data.get("noise") is None or isinstance(data["noise"], (int, float)))):
+        raise InputError(path, "not a label-settings file (expected {\"labeler\": str, \"config\": {...}, "
+                               "\"noise\": number or null}); delete it or run `ovaf label` again")
+    return {"labeler": data["labeler"], "config": data["config"], "noise": data["noise"]}
 
 
 def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None = None, noise: float | None = None,
