@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 COMMANDS = {
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.debug:
+        os.environ["OVAF_DEBUG"] = "1"  # native chatter (the renderer's banner) is shown too
     if args.threads is not None:
         if args.threads < 1:
             print("ovaf: error: --threads must be >= 1", file=sys.stderr)
@@ -68,17 +71,24 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads)
     from .errors import OvafError
+    from .interrupts import install_signal_handlers, remove_staged
 
+    restore = install_signal_handlers()
+    ok = False
     try:
-        return int(importlib.import_module(f"ovaf_app.commands.{args.command}").run(args) or 0)
+        code = int(importlib.import_module(f"ovaf_app.commands.{args.command}").run(args) or 0)
+        ok = code == 0
+        return code
     except OvafError as exc:
         if args.debug:
             raise
         print(f"ovaf {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("ovaf: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # SIGINT, SIGTERM or SIGHUP (interrupts.Interrupted): outputs left untouched
+        signum = getattr(exc, "signum", 2)
+        print(f"ovaf {args.command}: interrupted ({signal.Signals(signum).name})",
+              file=sys.stderr)
+        return 128 + signum
     except OSError as exc:  # the machine refused a file (permissions, a full disk, a vanished folder): name it
         if args.debug:
             raise
@@ -90,3 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"ovaf {args.command}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", file=sys.stderr)
         return 1
+    finally:
+        if not ok:
+            remove_staged()
+        restore()

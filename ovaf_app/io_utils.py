@@ -1,37 +1,119 @@
-"""Atomic file and folder writes: nothing half-written is ever left at the target path."""
+"""The one output writer: every file or folder a command writes goes through here.
+
+Rules (docs/ARCHITECTURE.md, "Outputs"):
+- Checked before any work (`check_writable`, `check_output_folder`, `check_apart`): the final name fits the file
+  system (length, an existing folder on its way that takes new files); an existing target that is not a regular
+  file (FIFO, device, socket, folder) is refused even with --force; an existing file needs --force; no output
+  equals, contains or lies inside an input of the same command.
+- Written to a staging name beside the final path, unique per process and call (`.NAME.PID-RANDOM.part.SUFFIX`),
+  then renamed onto it: the target holds either its old content or the whole new one, never a mixture.
+- Concurrent writers of one path: with --force (or for caches) the last rename wins, whole; without --force the
+  rename is a hard link that fails when the target appeared meanwhile, so the later writer fails with one line
+  and the earlier one's output stays.
+- SIGINT, SIGTERM and SIGHUP (handlers installed by the CLI) raise `Interrupted`, which unwinds every writer's
+  cleanup; a signal that arrives while outputs are being renamed into place waits until they are all in place.
+"""
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import secrets
 import shutil
+import stat
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 from .errors import InputError, OvafError
+from .interrupts import Interrupted, install_signal_handlers, remove_staged  # noqa: F401 (re-exported)
+from .interrupts import remove_path as _remove, signals_deferred as _signals_deferred, track as _track, untrack as _untrack
+
+def _name_max(folder: Path) -> int:
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
 
 
-def check_writable(path: str | Path, force: bool) -> Path:
-    """Refuse to overwrite an existing file unless `force`, and a place nothing can be written (before any work)."""
-    p = Path(path)
-    if p.exists() and not force:
-        raise OvafError(f"{p}: already exists (use --force to overwrite)")
-    if p.is_dir():
-        raise InputError(p, "is a folder, not a file")
-    check_can_create(p)
-    return p
+def staging_path(target: str | Path, tag: str = "part") -> Path:
+    """A fresh name beside `target` (.NAME.PID-RANDOM.TAG.SUFFIX), unique per process and call, that fits the file
+    system's name limit however long `target`'s name is (the name is shortened, never the suffix marker)."""
+    target = Path(target)
+    suffix = target.suffix if len(os.fsencode(target.suffix)) <= 16 else ""
+    tail = os.fsencode(f".{os.getpid()}-{secrets.token_hex(4)}.{tag}{suffix}")
+    head = os.fsencode("." + target.name)
+    room = min(_name_max(_nearest_folder(target)), 255) - len(tail)
+    head = head[:room].decode("utf-8", errors="ignore").encode("utf-8") if _is_utf8(head) else head[:room]
+    return target.with_name(os.fsdecode(head + tail))
 
 
-def check_can_create(path: str | Path) -> Path:
-    """Fail early, with one line naming `path`, where it could not be created: the nearest existing folder on its way
-    must take a new file (probed with a temp file that is removed at once; missing folders are made later)."""
-    p = Path(path)
+def _is_utf8(b: bytes) -> bool:
+    try:
+        b.decode("utf-8")
+        return True
+    except UnicodeDecodeError:
+        return False
+
+
+def _nearest_folder(p: Path) -> Path:
     anc = p.parent
     while not anc.exists() and anc != anc.parent:
         anc = anc.parent
-    if not anc.is_dir():
+    return anc
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _stat(p: Path) -> os.stat_result | None:
+    try:
+        return os.stat(p)  # follows links: a link to a device is a device
+    except OSError:  # missing, a dangling link, a name the system refuses: check_name says which
+        return None
+
+
+def check_input_file(path: str | Path, what: str = "file") -> Path:
+    """An input that is a readable regular file (a FIFO would block a reader for ever, a device never end)."""
+    p = Path(path)
+    st = _stat(p)
+    if st is None:
+        raise InputError(p, f"{what} not found")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(p, f"is {_kind(st.st_mode)}, not a regular {what}")
+    return p
+
+
+def check_name(path: str | Path) -> Path:
+    """Fail early, with one line naming `path`, where it could not be created: every missing name on its way must
+    fit the file system, and the nearest existing folder must take a new file (probed with a temp file that is
+    removed at once; missing folders are made when the output is written)."""
+    p = Path(path)
+    if p.name in ("", ".", ".."):
+        raise InputError(p, "is not a file name")
+    if len(os.fsencode(os.path.abspath(p))) >= 4096:
+        raise InputError(p, "path is too long (at most 4095 bytes)")
+    anc = _nearest_folder(p)
+    st = _stat(anc)
+    if st is None or not stat.S_ISDIR(st.st_mode):
         raise InputError(p, f"cannot be created: {anc} is not a folder")
+    limit = _name_max(anc)
+    q = p
+    while q != anc and q != q.parent:
+        n = len(os.fsencode(q.name))
+        if n > limit:
+            raise InputError(p, f"name {q.name[:40]}... is {n} bytes long; the file system allows {limit}")
+        q = q.parent
     try:
         with tempfile.TemporaryFile(dir=anc, prefix=".ovaf-probe-"):
             pass
@@ -40,59 +122,253 @@ def check_can_create(path: str | Path) -> Path:
     return p
 
 
+check_can_create = check_name  # the older name
+
+
+def check_writable(path: str | Path, force: bool) -> Path:
+    """Before any work: an output file that may be written. An existing regular file needs `force`; anything
+    else there (folder, FIFO, device, socket) is refused even with it."""
+    p = Path(path)
+    st = _stat(p)
+    if st is not None:
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(p, f"is {_kind(st.st_mode)}, not a regular file: refusing to replace it")
+        if not force:
+            raise OvafError(f"{p}: already exists (use --force to overwrite)")
+    check_name(p)
+    return p
+
+
+def check_output_folder(path: str | Path, force: bool, marker: str | None = None) -> Path:
+    """Before any work: an output folder that may be written. An existing non-empty folder needs `force` and,
+    with `marker`, must hold that file (so --force replaces only what this program wrote); anything else
+    there is refused."""
+    p = Path(path)
+    st = _stat(p)
+    if st is not None:
+        if not stat.S_ISDIR(st.st_mode):
+            raise InputError(p, f"is {'a file' if stat.S_ISREG(st.st_mode) else _kind(st.st_mode)}, not a folder: "
+                                "refusing to replace it")
+        if any(p.iterdir()):
+            if not force:
+                raise OvafError(f"{p}: already exists (use --force to replace it)")
+            if marker and not (p / marker).is_file():
+                raise InputError(p, f"is a folder without {marker}: refusing to replace it, even with --force")
+    check_name(p)
+    return p
+
+
+def check_apart(outputs: Iterable[str | Path | None], inputs: Iterable[str | Path | None]) -> None:
+    """Refuse (before anything is touched) an output that is, contains or lies inside an input."""
+    ins = [(i, Path(os.path.realpath(i))) for i in inputs if i is not None and str(i) != ""]
+    for o in outputs:
+        if o is None or str(o) == "":
+            continue
+        ro = Path(os.path.realpath(o))
+        for i, ri in ins:
+            same = ro == ri
+            if not same and ro.exists() and ri.exists():
+                with contextlib.suppress(OSError):
+                    same = os.path.samefile(ro, ri)  # a hard link to the input
+            if same:
+                how = "is"
+            elif ri in ro.parents:
+                how = "lies inside"
+            elif ro in ri.parents:
+                how = "contains"
+            else:
+                continue
+            raise InputError(o, f"{how} the input {i}: inputs are never written (choose another output)")
+
+
 def _unwritable(target: Path, exc: OSError) -> OSError:
     """The OSError of a failed write, naming the target rather than its temp path (callers that write caches
     best-effort still catch OSError; the CLI prints it as one line)."""
     return type(exc)(exc.errno, f"cannot write ({exc.strerror or exc})", str(target))
 
 
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temp path beside `path`; rename it onto `path` only if the block succeeds."""
-    target = Path(path)
+def _make_parents(folder: Path) -> list[Path]:
+    """mkdir -p; returns the folders it made (deepest last) so a failed write can remove them again."""
+    made = []
+    q = folder
+    while not q.exists() and q != q.parent:
+        made.append(q)
+        q = q.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    return made[::-1]
+
+
+def _unmake(made: list[Path]) -> None:
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:
+            break
+
+
+def _check_target(target: Path, replace: bool) -> None:
+    st = _stat(target)
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise InputError(target, f"is {_kind(st.st_mode)}, not a regular file: refusing to replace it")
+    if not replace and os.path.lexists(target):
+        raise OvafError(f"{target}: already exists (another process wrote it meanwhile; use --force to replace it)")
+
+
+def _commit(staged: Path, target: Path, replace: bool) -> None:
+    if not replace:
+        try:
+            os.link(staged, target)  # atomic: fails if the target appeared meanwhile
+        except FileExistsError:
+            raise OvafError(f"{target}: already exists (another process wrote it meanwhile; use --force to "
+                            "replace it)") from None
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EMLINK, errno.EXDEV):
+                raise _unwritable(target, exc) from None
+            _check_target(target, False)  # no hard links here: check, then rename
+        else:
+            staged.unlink()
+            return
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=target.parent)
+        os.replace(staged, target)
     except OSError as exc:
         raise _unwritable(target, exc) from None
-    os.close(fd)
-    tmp_path = Path(tmp)
+
+
+@contextlib.contextmanager
+def _folders_locked(folders: Iterable[Path], wait_s: float = 5.0) -> Iterator[None]:
+    """Hold an advisory lock (flock) on each folder while outputs are renamed into it, so the files of one
+    process's output set (a field and its cache) are never interleaved with another's. Released on exit or death."""
+    import fcntl
+    import time
+
+    fds: list[int] = []
     try:
-        yield tmp_path
-        try:
-            os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results should have normal permissions
-            os.replace(tmp_path, target)
-        except OSError as exc:
-            raise _unwritable(target, exc) from None
+        for d in sorted({os.path.realpath(f) for f in folders}):  # one order everywhere: no deadlock
+            try:
+                fd = os.open(d, os.O_RDONLY)
+            except OSError:
+                continue  # cannot lock here: the renames are still atomic one by one
+            fds.append(fd)
+            deadline = time.monotonic() + wait_s
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise OvafError(f"{d}: another process keeps writing here; try again") from None
+                    time.sleep(0.01)
+                except OSError:
+                    break
+        yield
     finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        for fd in fds:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterator[list[Path]]:
+    """Yield one staging path beside each final path; when the block succeeds, all are renamed into place (the
+    renames are not interrupted by signals), else all are removed. `replace=False`: a target that appeared
+    meanwhile is not replaced (OvafError, nothing renamed)."""
+    targets = [Path(f) for f in finals]
+    staged: list[Path] = []
+    made: list[Path] = []
+    done = False
+    try:
+        for t in targets:
+            try:
+                made += _make_parents(t.parent)
+                s = staging_path(t)
+                os.close(os.open(s, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            except OSError as exc:
+                raise _unwritable(t, exc) from None
+            _track(s)
+            staged.append(s)
+        yield staged
+        with _signals_deferred(), _folders_locked({t.parent for t in targets}):
+            for t in targets:
+                _check_target(t, replace)
+            for t, s in zip(targets, staged):
+                _commit(s, t, replace)
+                _untrack(s)
+            done = True
+    finally:
+        for s in staged:
+            _untrack(s)
+            if os.path.lexists(s):
+                _remove(s)
+        if not done:
+            _unmake(made)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, replace: bool = True) -> Iterator[Path]:
+    """Yield a staging path beside `path`; rename it onto `path` only if the block succeeds."""
+    with staged_outputs([path], replace) as (tmp,):
+        yield tmp
 
 
 @contextlib.contextmanager
 def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
-    """Yield a temp folder beside `path`; it replaces `path` only if the block succeeds."""
+    """Yield a staging folder beside `path`; it replaces `path` (a folder) only if the block succeeds. Concurrent
+    writers: the last to finish wins, whole (each moves what is there aside and renames its own in)."""
     target = Path(path)
+    made: list[Path] = []
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+        made = _make_parents(target.parent)
+        tmp = staging_path(target)
+        os.mkdir(tmp)
     except OSError as exc:
+        _unmake(made)
         raise _unwritable(target, exc) from None
+    _track(tmp)
+    done = False
     try:
         yield tmp
-        if target.exists():
-            if not overwrite:
-                raise OvafError(f"{target}: already exists (use --force to overwrite)")
-            old = target.with_name(f".{target.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(target, old)
-            os.replace(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
+        with _signals_deferred(), _folders_locked({target.parent}):
+            _commit_dir(tmp, target, overwrite)
+            done = True
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        _untrack(tmp)
+        if os.path.lexists(tmp):
+            _remove(tmp)
+        if not done:
+            _unmake(made)
+
+
+def _commit_dir(tmp: Path, target: Path, overwrite: bool) -> None:
+    moved: list[Path] = []  # earlier contents moved aside, removed once the new folder is in place
+    try:
+        for _ in range(8):
+            try:
+                os.rename(tmp, target)  # works where nothing is there, or an empty folder
+                break
+            except OSError as exc:
+                if exc.errno == errno.ENOTDIR:
+                    raise InputError(target, "is not a folder: refusing to replace it") from None
+                if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                    raise _unwritable(target, exc) from None
+            if not overwrite:
+                raise OvafError(f"{target}: already exists (use --force to replace it)")
+            old = staging_path(target, "old")
+            try:
+                os.rename(target, old)
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                raise _unwritable(target, exc) from None
+            moved.append(old)
+        else:
+            raise OvafError(f"{target}: other processes keep replacing it; try again")
+    except BaseException:
+        if moved and not os.path.lexists(target):  # put the last content back rather than leave nothing
+            with contextlib.suppress(OSError):
+                os.rename(moved.pop(), target)
+        raise
+    finally:
+        for old in moved:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def mark_used(path: Path) -> None:
@@ -120,26 +396,36 @@ def prune_cache(folder: Path, pattern: str, keep: int) -> list[Path]:
     return removed
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_json(path: str | Path, obj: Any, indent: int | None = 2) -> None:
+def write_json(path: str | Path, obj: Any, indent: int | None = 2, replace: bool = True) -> None:
     """Write JSON atomically."""
-    with atomic_path(path) as tmp:
+    with atomic_path(path, replace) as tmp:
         tmp.write_text(json.dumps(obj, indent=indent))
 
 
+def _no_constant(name: str):
+    raise ValueError(f"non-finite number {name} (numbers must be finite)")
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if v != v or v in (float("inf"), float("-inf")):
+        raise ValueError(f"number {text[:30]} is out of range (numbers must be finite)")
+    return v
+
+
+def parse_json(text: str) -> Any:
+    """json.loads that refuses NaN, Infinity and numbers that overflow to them."""
+    return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+
+
 def read_json(path: str | Path) -> Any:
-    """Read JSON, turning any failure into a one-line InputError."""
-    p = Path(path)
+    """Read JSON (finite numbers only), turning any failure into a one-line InputError."""
+    p = check_input_file(path)
     try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(p, "file not found") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return parse_json(p.read_text())
+    except OSError as exc:
+        raise InputError(p, f"cannot read ({exc.strerror or exc})") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise InputError(p, f"not valid JSON ({exc})") from None
 
 
@@ -147,15 +433,15 @@ def read_config_file(path: str | Path, what: str = "config") -> dict[str, Any]:
     """A JSON or TOML (by suffix) object of settings; any failure is a one-line InputError naming the file."""
     import tomllib
 
-    p = Path(path)
+    p = check_input_file(path, what)
     toml = p.suffix.lower() == ".toml"
     try:
         text = p.read_text()
     except OSError as exc:
         raise InputError(p, f"cannot read {what} ({exc.strerror or exc})") from None
     try:
-        data = tomllib.loads(text) if toml else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        data = tomllib.loads(text) if toml else parse_json(text)
+    except (tomllib.TOMLDecodeError, ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise InputError(p, f"not valid {'TOML' if toml else 'JSON'} ({exc})") from None
     if not isinstance(data, dict):
         raise InputError(p, f"{what} must be an object of settings")

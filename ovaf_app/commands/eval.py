@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..errors import OvafError
+from ..errors import InputError, OvafError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,17 +52,26 @@ def run(args: argparse.Namespace) -> int:
         return _benchmark(args)
     if not args.scene or not args.field:
         raise OvafError("give SCENE and --field FIELD (or --benchmark)")
-    from ..io_utils import check_writable, write_json
+    from ..field.features import features_path_for
+    from ..io_utils import check_apart, check_writable, write_json
     from ..scene.store import SceneStore
 
     if args.json:
         check_writable(args.json, args.force)
+        check_apart([args.json], [args.scene, args.field, features_path_for(args.field), args.queries])
     store = SceneStore(args.scene)
     if not store.has_ground_truth:
         raise OvafError(f"{store.path}: scene has no ground truth (labels.json + part_ids.npy) to evaluate against")
     queries = store.queries(args.queries)
     if not queries:
         raise OvafError(f"{args.queries or store.path / 'queries.json'}: no queries")
+    import numpy as np
+
+    present = np.unique(store.gt_part_ids())
+    if not any(np.isin(q["targets"], present).any() for q in queries):  # an eval that would score nothing
+        raise InputError(args.queries or store.path / "queries.json",
+                         f"none of its {len(queries)} queries has a target part with points in "
+                         f"{store.path / 'part_ids.npy'}: nothing to score")
 
     from ..eval.metrics import evaluate
     from ..query.engine import QueryEngine
@@ -78,5 +87,5 @@ def run(args: argparse.Namespace) -> int:
           f"accuracy {report['accuracy']:.2f}  targets on part {report['target_accuracy']:.2f}  "
           f"({report['n_queries']} queries)")
     if args.json:
-        write_json(args.json, report)
+        write_json(args.json, report, replace=args.force)
     return 0

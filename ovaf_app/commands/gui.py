@@ -42,26 +42,59 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def validate(args: argparse.Namespace) -> None:
+    """Everything `gui` can check before the window opens, as the headless commands check it."""
+    import math
+
+    from ..field.features import features_path_for
+    from ..io_utils import check_apart, check_writable
+
+    if args.query is not None:
+        from ..query.engine import validate_texts
+
+        args.query = validate_texts([args.query])[0]  # a blank instruction is refused as `query` refuses it
+    if args.threshold is not None and not math.isfinite(args.threshold):
+        raise OvafError(f"--threshold must be a finite number, got {args.threshold}")
+    if args.timeout is not None and not args.timeout > 0:
+        raise OvafError(f"--timeout must be > 0 seconds, got {args.timeout}")
+    if args.query is not None and args.scene is not None and not args.field:
+        raise OvafError("--query needs --field (the trained field that answers it)")
+    if args.field and args.scene is None:
+        raise OvafError("--field needs SCENE (the scene the field was trained on)")
+    outs = [Path(p) for p in (args.screenshot, args.report, args.rerun) if p]
+    if args.export:
+        outs += [Path(args.export) / name for name in ("region.ply", "targets.json", "screenshot.png")]
+    if len({p.resolve() for p in outs}) != len(outs):
+        raise OvafError("two outputs would write the same file; give distinct paths")
+    for out in outs:
+        check_writable(out, args.force)
+    if args.screenshot and Path(args.screenshot).suffix.lower() != ".png":
+        raise OvafError(f"{args.screenshot}: --screenshot must be a .png file")
+    if args.scene is None:
+        return
+    from ..field.features import FeatureCache
+    from ..field.io import check_compatible, read_field_meta
+    from ..scene.store import SceneStore
+
+    inputs = [args.scene] + ([args.field, features_path_for(args.field)] if args.field else [])
+    check_apart(outs + ([Path(args.export)] if args.export else []), inputs)
+    store = SceneStore(args.scene)  # a bad folder is a one-line error before any window opens
+    store.cloud()
+    if args.field:
+        check_compatible(args.field, read_field_meta(args.field), scene_fingerprint=store.fingerprint)
+        feats = features_path_for(args.field)
+        fp = FeatureCache.read_meta(feats).get("scene_fingerprint")
+        if fp != store.fingerprint:
+            raise OvafError(f"{feats}: belongs to another scene (fingerprint {fp}, scene {store.path} has "
+                            f"{store.fingerprint}); train a field for this scene")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..gui.app import Automation, run_gui, x_display_error
     from ..gui.settings import Settings
-    from ..io_utils import check_writable
 
     size = _size(args.size)
-    if args.query is not None and args.scene is not None and not args.field:
-        raise OvafError("--query needs --field (the trained field that answers it)")
-    for out in (args.screenshot, args.report, args.rerun):
-        if out:
-            check_writable(out, args.force)
-    if args.export:
-        for name in ("region.ply", "targets.json", "screenshot.png"):
-            check_writable(Path(args.export) / name, args.force)
-    if args.scene is not None:
-        from ..scene.store import SceneStore
-
-        SceneStore(args.scene)  # a bad folder is a one-line error before any window opens
-        if args.field and not Path(args.field).is_file():
-            raise OvafError(f"{args.field}: field not found (train one with `ovaf train`)")
+    validate(args)  # arguments, outputs, scene and field: one line, exit 2, before any window opens
     why = x_display_error()
     if why:
         raise OvafError(f"{why}: {HEADLESS_HINT}")
@@ -81,4 +114,8 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(color_mode=args.color, target_style=args.targets,
                         threshold_mode="manual" if args.threshold is not None else "auto",
                         manual_threshold=args.threshold if args.threshold is not None else 0.5)
-    return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample)
+    from ..render.offscreen import ensure_runtime_dir, quiet_native
+
+    ensure_runtime_dir()
+    with quiet_native():  # the renderer's banner and notes; the app's own errors still reach stderr
+        return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample)

@@ -29,11 +29,12 @@ def run(args: argparse.Namespace) -> int:
     # Warnings (e.g. skipped corrupt frames) print as single "ovaf: warning: ..." lines, not tracebacks.
     logging.basicConfig(level=logging.WARNING, format="ovaf: warning: %(message)s")
     out = Path(args.out)
-    if out.exists() and not args.force and (not out.is_dir() or any(out.iterdir())):
-        raise OvafError(f"{out}: already exists (use --force to replace it)")
-    from ..io_utils import check_can_create
+    from ..io_utils import check_apart, check_output_folder
 
-    check_can_create(out)
+    # --force replaces only a scene folder; the capture read is never written.
+    check_output_folder(out, args.force, marker="scene.json")
+    if args.src and not args.synthetic:
+        check_apart([out], [args.src])
     # `not x > 0` (rather than x <= 0) also refuses NaN; --max-depth inf means no limit.
     if not (0 < args.voxel < float("inf")) or args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
         raise OvafError("--voxel must be a finite number > 0, --stride >= 1 and --max-frames >= 1")
@@ -45,14 +46,14 @@ def run(args: argparse.Namespace) -> int:
     if args.synthetic:
         from ..scene.synthetic import generate_scene
 
-        generate_scene(args.synthetic, out, seed=args.seed, fusion=fusion)
+        generate_scene(args.synthetic, out, seed=args.seed, fusion=fusion, overwrite=args.force)
     else:
         if not args.src:
             raise OvafError("ingest needs SRC (a capture) or --synthetic kitchen|lab")
         from ..scene.readers import ingest_capture
 
         ingest_capture(Path(args.src), out, fmt=args.format, fusion=fusion, stride=args.stride,
-                       max_frames=args.max_frames, progress=sys.stderr.isatty())
+                       max_frames=args.max_frames, progress=sys.stderr.isatty(), overwrite=args.force)
     from ..scene.store import SceneStore
 
     s = SceneStore(out)

@@ -28,9 +28,10 @@ def run(args: argparse.Namespace) -> int:
     store = SceneStore(args.scene)
     config = load_config(args.config)
     if args.rerun:
-        from ..io_utils import check_writable
+        from ..io_utils import check_apart, check_writable
 
         check_writable(args.rerun, args.force)  # before any labelling
+        check_apart([args.rerun], [args.scene, args.config])
     ls = ensure_labels(store, labeler=args.labeler, config=config, noise=args.noise, progress=not args.quiet,
                        rerun_path=args.rerun, force=args.force)
     frames = len({d["frame"] for d in ls.detections})

@@ -8,7 +8,6 @@ All output paths are checked before anything is computed or written; existing fi
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -47,7 +46,8 @@ def _outputs(args: argparse.Namespace, texts: list[str]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io_utils import check_writable
+    from ..field.features import features_path_for
+    from ..io_utils import check_apart, check_writable, staged_outputs
     from ..query.engine import validate_texts
     from ..scene.store import SceneStore
 
@@ -59,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError("two outputs would write the same file; give distinct paths")
     for p in outs:
         check_writable(p, args.force)
+    check_apart(outs, [args.scene, args.field, features_path_for(args.field)])
     store = SceneStore(args.scene)
 
     from ..query import export
@@ -73,18 +74,14 @@ def run(args: argparse.Namespace) -> int:
                  if best else "no region")
         print(f"[{i + 1}] {res.query!r}: threshold {res.threshold:.3f} ({res.mode}), {len(res.selected)} points, "
               f"{len(res.regions)} regions; {where}; {res.timing_ms.get('total', 0):.1f} ms")
-    # Everything is computed: write each output to a staged temp file, then move them all into place,
-    # so a failure in any writer leaves none of the requested outputs behind.
-    staged: dict[Path, Path] = {}
+    # Everything is computed: each output is written to its own staging file, then all are renamed into place
+    # (io_utils.staged_outputs), so a failure in any writer leaves none of the requested outputs behind.
+    with staged_outputs(outs, replace=args.force) as staged_paths:
+        staged = dict(zip(outs, staged_paths))
 
-    def stage(final: str | Path) -> Path:
-        final = Path(final)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(f".{final.name}.staged{final.suffix}")
-        staged[final] = tmp
-        return tmp
+        def stage(final: str | Path) -> Path:
+            return staged[Path(final)]
 
-    try:
         if args.json:
             export.write_results_json(stage(args.json), results, force=True)
         if args.targets:
@@ -103,11 +100,5 @@ def run(args: argparse.Namespace) -> int:
             from ..query.rerun_log import log_results
 
             log_results(stage(args.rerun), store, results, force=True)
-        for final, tmp in staged.items():
-            os.replace(tmp, final)
-    finally:
-        for tmp in staged.values():
-            if tmp.exists():
-                tmp.unlink()
     sys.stdout.flush()
     return 0

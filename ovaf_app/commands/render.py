@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("EGL_PLATFORM", "surfaceless")  # before open3d is imported
-    from ..io_utils import check_writable
+    from ..field.features import features_path_for
+    from ..io_utils import check_apart, check_writable, staged_outputs
     from ..scene.store import SceneStore
 
     if args.text is not None and not args.field:
@@ -43,6 +44,10 @@ def run(args: argparse.Namespace) -> int:
     check_writable(out, args.force)
     if args.rerun:
         check_writable(args.rerun, args.force)
+        if Path(args.rerun).resolve() == out.resolve():
+            raise OvafError("--out and --rerun would write the same file; give distinct paths")
+    outs = [out] + ([Path(args.rerun)] if args.rerun else [])
+    check_apart(outs, [args.scene] + ([args.field, features_path_for(args.field)] if args.field else []))
     store = SceneStore(args.scene)
     if not (16 <= args.width <= 8192 and 16 <= args.height <= 8192):
         raise OvafError(f"image size {args.width}x{args.height}: width and height must be within 16..8192")
@@ -68,13 +73,16 @@ def run(args: argparse.Namespace) -> int:
               f"{len(result.regions)} regions; {result.timing_ms.get('total', 0):.1f} ms")
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    path = offscreen.render_scene(store, out, result, args.width, args.height, view=args.view,
-                                  point_size=args.point_size, mode=args.color, targets=args.targets,
-                                  legend=not args.no_legend, force=args.force, timings=timings)
-    print(f"wrote {path} ({args.width}x{args.height}, view {args.view}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
+    with staged_outputs(outs, replace=args.force) as staged:  # the PNG and the recording, both or neither
+        offscreen.render_scene(store, staged[0], result, args.width, args.height, view=args.view,
+                               point_size=args.point_size, mode=args.color, targets=args.targets,
+                               legend=not args.no_legend, force=True, timings=timings)
+        if args.rerun:
+            from ..render.rerun_log import write_recording
+
+            write_recording(staged[1], store, [result] if result else [], force=True)
+    print(f"wrote {out} ({args.width}x{args.height}, view {args.view}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
           f"(render {timings.get('render_ms', 0):.0f} ms)")
     if args.rerun:
-        from ..render.rerun_log import write_recording
-
-        print(f"wrote {write_recording(args.rerun, store, [result] if result else [], force=args.force)}")
+        print(f"wrote {args.rerun}")
     return 0

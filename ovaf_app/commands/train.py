@@ -68,20 +68,23 @@ def run(args: argparse.Namespace) -> int:
     from ..field.train import train_field
     from ..scene.store import SceneStore
 
+    from ..device import resolve_device
+    from ..field.io import checkpoint_path
+    from ..io_utils import check_apart, check_writable
+
     store = SceneStore(args.scene)
     cfg = build_config(args)
+    resolve_device(args.device)  # a device this machine lacks is one line before any work
     out = Path(args.out)
     if out.suffix != ".ovaf":
         raise OvafError(f"{out}: field files end in .ovaf")
-    if out.is_dir():
-        raise OvafError(f"{out}: is a folder, not a field file")
-    from ..field.io import checkpoint_path
-    from ..io_utils import check_can_create
-
     # An existing field is replaced only on request; resuming an interrupted retrain of it is that request.
-    if out.exists() and not args.force and not (args.resume and checkpoint_path(out).is_file()):
-        raise OvafError(f"{out}: already exists (use --force to replace it)")
-    check_can_create(out)  # before labelling and training, not after them
+    # All three files are checked before labelling and training, not after them.
+    ckpt, feats = checkpoint_path(out), features_path_for(out)
+    check_writable(out, args.force or (args.resume and ckpt.is_file()))
+    for extra in (feats, ckpt):
+        check_writable(extra, True)  # written beside the field: no FIFO, device or folder there
+    check_apart([out, feats, ckpt], [args.scene, args.config])
     try:
         from ..perception.pipeline import ensure_labels
     except ImportError:

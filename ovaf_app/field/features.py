@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..io_utils import atomic_path
+from ..io_utils import atomic_path, check_input_file
 
 HEADS = ("visual", "affordance")
 FEATURES_SUFFIX = ".features.safetensors"
@@ -116,16 +116,39 @@ class FeatureCache:
         from safetensors import safe_open
 
         p = Path(path)
-        if not p.is_file():
+        if not p.exists():
             raise InputError(p, "feature cache not found (re-run `ovaf train`)")
+        check_input_file(p, "feature cache")
         try:
             with safe_open(str(p), framework="pt") as fh:
-                meta = json.loads(fh.metadata().get("ovaf_meta", "{}"))
+                meta = json.loads((fh.metadata() or {}).get("ovaf_meta", "{}"))
+                if not isinstance(meta, dict):
+                    raise ValueError("its ovaf_meta header is not an object")
                 if not tensors:
                     return FeatureCache({}, meta)
                 heads = {}
-                for h in {k.split(".")[0] for k in fh.keys()}:
+                for h in sorted({k.split(".")[0] for k in fh.keys()}):
                     heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef").half())
         except Exception as exc:  # safetensors raises several types for corrupt files
             raise InputError(p, f"not a valid feature cache ({exc})") from None
+        _check_heads(p, heads)
         return FeatureCache(heads, meta)
+
+
+def _check_heads(p: Path, heads: dict[str, HeadFeatures]) -> None:
+    """Shapes that fit together and finite values only (NaN scores would select nothing, silently)."""
+    if not heads:
+        raise InputError(p, "feature cache holds no heads")
+    rows = {hf.coef.shape[0] if hf.coef.ndim == 2 else -1 for hf in heads.values()}
+    for h, hf in heads.items():
+        if hf.basis.ndim != 2 or hf.coef.ndim != 2 or hf.basis.shape[1] != hf.coef.shape[1]:
+            raise InputError(p, f"feature cache head {h!r}: basis {tuple(hf.basis.shape)} and coefficients "
+                                f"{tuple(hf.coef.shape)} do not fit together")
+        if len(rows) != 1:
+            raise InputError(p, "feature cache heads have different numbers of points")
+        if not bool(torch.isfinite(hf.basis).all()):
+            raise InputError(p, f"feature cache head {h!r}: basis has non-finite values (NaN or inf)")
+        for lo in range(0, hf.coef.shape[0], 1 << 20):  # in blocks: no (N, k) temporary
+            if not bool(torch.isfinite(hf.coef[lo:lo + (1 << 20)]).all()):
+                raise InputError(p, f"feature cache head {h!r}: coefficients have non-finite values (NaN or inf); "
+                                    "retrain the field")

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from ..errors import InputError
-from ..io_utils import atomic_path
+from ..io_utils import atomic_path, check_input_file
 from .config import FieldConfig
 from .model import AffordanceField
 
@@ -48,8 +48,9 @@ def read_field_meta(path: str | Path) -> dict[str, Any]:
     from safetensors import safe_open
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise InputError(p, "field file not found (train one with `ovaf train`)")
+    check_input_file(p, "field file")
     try:
         with safe_open(str(p), framework="pt") as fh:
             meta = json.loads((fh.metadata() or {}).get("ovaf_field", "null"))
@@ -57,9 +58,40 @@ def read_field_meta(path: str | Path) -> dict[str, Any]:
         raise InputError(p, f"not a valid .ovaf field file ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise InputError(p, "not an .ovaf field file (no ovaf-field header)")
-    if int(meta.get("version", 0)) > VERSION:
-        raise InputError(p, f"field file version {meta.get('version')} is newer than this ovaf (reads <= {VERSION})")
+    if not isinstance(meta.get("version"), int) or meta["version"] > VERSION:
+        raise InputError(p, f"field file version {meta.get('version')!r} is not one this ovaf reads (<= {VERSION})")
+    problem = _header_problem(meta)
+    if problem:
+        raise InputError(p, f"field header: {problem}")
     return meta
+
+
+def _header_problem(meta: dict[str, Any]) -> str | None:
+    """The header's numbers and names, where present: finite, in range, of the right type."""
+    import math
+
+    def num(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if "scene_fingerprint" in meta and not isinstance(meta["scene_fingerprint"], str):
+        return "scene_fingerprint must be a string"
+    if "bounds" in meta:
+        b = meta["bounds"]
+        if (not isinstance(b, list) or len(b) != 2 or not all(isinstance(r, list) and len(r) == 3 for r in b)
+                or not all(num(v) for r in b for v in r) or not all(lo <= hi for lo, hi in zip(*b))):
+            return "bounds must be [[lo x, y, z], [hi x, y, z]] of finite numbers with lo <= hi"
+    if "dims" in meta:
+        d = meta["dims"]
+        if not isinstance(d, dict) or not all(isinstance(d.get(k), int) and 0 < d[k] <= 8192
+                                              for k in ("visual", "affordance")):
+            return "dims must hold visual and affordance sizes in 1..8192"
+    if "steps" in meta and not (isinstance(meta["steps"], int) and meta["steps"] >= 0):
+        return "steps must be an integer >= 0"
+    if "train_seconds" in meta and not (num(meta["train_seconds"]) and meta["train_seconds"] >= 0):
+        return "train_seconds must be a finite number >= 0"
+    if "config" in meta and not isinstance(meta["config"], dict):
+        return "config must be an object"
+    return None
 
 
 def check_compatible(path: str | Path, meta: dict[str, Any], scene_fingerprint: str | None = None,

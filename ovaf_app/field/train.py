@@ -29,6 +29,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError
+from ..io_utils import staged_outputs
 from ..runtime import frozen_gc, keep_freed_memory
 from ..perception.labelset import LabelSet
 from ..perception.refine import MATCH_VOXELS
@@ -341,9 +342,12 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     observed = observed_heads(cloud_xyz, labels, MATCH_VOXELS * voxel, model.heads, cfg.feature_rank)
     # Written with the observations (`observed` in its meta: caches from before lack them and answer with the
     # field alone); the eval callback sees the field alone at every step, the last one included.
-    FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in observed.items()}},
-                 {**cache.meta, "observed": list(model.heads)}).save(features_path_for(out))
-    save_field(out, model, meta)  # last: an existing field always has its cache
+    # The cache and the field are renamed into place together (io_utils.staged_outputs), so a field always has
+    # its own cache, even when two trainings of one path finish at once.
+    with staged_outputs([features_path_for(out), out]) as (feats_tmp, field_tmp):
+        FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in observed.items()}},
+                     {**cache.meta, "observed": list(model.heads)}).save(feats_tmp)
+        save_field(field_tmp, model, meta)
     if eval_callback is not None and st["step"] % cfg.eval_every != 0:
         eval_callback(st["step"], st["seconds"], cache)
     ckpt.unlink(missing_ok=True)

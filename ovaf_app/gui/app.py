@@ -9,6 +9,7 @@ paths for scripts and tests (query as if typed, exports, screenshot, report, qui
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 import traceback
@@ -654,6 +655,7 @@ class OvafWindow:
     def _on_error(self, exc: BaseException) -> None:
         msg = str(exc) if isinstance(exc, OvafError) else f"{type(exc).__name__}: {exc}"
         self._status(f"Error: {msg}")
+        print(f"ovaf gui: error: {' '.join(msg.split())}", file=sys.stderr, flush=True)  # one line, as the CLI's
         if not isinstance(exc, OvafError):
             print(getattr(exc, "__traceback_text__", None) or "".join(traceback.format_exception(exc)), flush=True)
         if self.auto is not None and self.auto.quit:

@@ -52,9 +52,11 @@ class RerunLogger:
         except ImportError:
             raise OvafError("--rerun needs rerun-sdk (pip install 'ovaf[rerun]')") from None
         self.rr = rr
+        from ..io_utils import atomic_path
+
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self._staged = atomic_path(self.path)  # the one output writer: a staging file, renamed by close()
+        self.tmp = self._staged.__enter__()
         self.rec = rr.RecordingStream(APP_ID)
         self.rec.save(str(self.tmp))
         self.step = 0
@@ -99,13 +101,13 @@ class RerunLogger:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
-        self.tmp.replace(self.path)
+        self._staged.__exit__(None, None, None)
 
     def abort(self) -> None:
         try:
             self.rec.disconnect()
         finally:
-            self.tmp.unlink(missing_ok=True)
+            self._staged.__exit__(OvafError, OvafError("recording abandoned"), None)
 
 
 def _subsample(n: int, k: int) -> np.ndarray:

@@ -9,13 +9,17 @@ changes.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import gc
 import os
 import signal
+import stat
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -45,7 +49,76 @@ _renderer = None                  # the one OffscreenRenderer of this process
 _renderer_size: tuple[int, int] | None = None
 
 
+def ensure_runtime_dir() -> str:
+    """$XDG_RUNTIME_DIR when it is a private folder of this user, else a private one (mode 0700) under the temp
+    folder, set in the environment (Mesa otherwise prints "error: XDG_RUNTIME_DIR is invalid or not set")."""
+    def private(d: str) -> bool:
+        try:
+            st = os.stat(d)
+        except OSError:
+            return False
+        return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o077
+
+    cur = os.environ.get("XDG_RUNTIME_DIR", "")
+    if cur and private(cur):
+        return cur
+    d = os.path.join(tempfile.gettempdir(), f"ovaf-runtime-{os.getuid()}")
+    try:
+        os.mkdir(d, 0o700)
+    except FileExistsError:
+        pass
+    except OSError:
+        d = ""
+    if not d or not private(d):  # someone else's, or not a folder: a fresh one
+        d = tempfile.mkdtemp(prefix=f"ovaf-runtime-{os.getuid()}-")
+    os.environ["XDG_RUNTIME_DIR"] = d
+    return d
+
+
+@contextlib.contextmanager
+def quiet_native() -> Iterator[None]:
+    """Open3D's C++ side (Filament, EGL) prints a banner on stdout and notes on stderr that no caller can turn
+    off: file descriptors 1 and 2 point at /dev/null inside the block, unless OVAF_DEBUG is set (--debug).
+    Python's own sys.stdout / sys.stderr keep writing where they did (the GUI's one-line errors)."""
+    if os.environ.get("OVAF_DEBUG"):
+        yield
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    streams = {1: "stdout", 2: "stderr"}
+    old = {fd: getattr(sys, name) for fd, name in streams.items()}
+    for f in old.values():
+        f.flush()
+    libc.fflush(None)
+    saved = {fd: os.dup(fd) for fd in streams}
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd, name in streams.items():
+            try:
+                real = old[fd].fileno() == fd
+            except (AttributeError, OSError, ValueError):  # a capture object (tests): leave it
+                real = False
+            if real:
+                setattr(sys, name, open(saved[fd], "w", buffering=1, closefd=False, encoding=old[fd].encoding,
+                                        errors=getattr(old[fd], "errors", None)))
+            os.dup2(null, fd)
+        yield
+    finally:
+        libc.fflush(None)  # what C++ buffered goes to /dev/null, not to the restored descriptors
+        for fd, name in streams.items():
+            cur = getattr(sys, name)
+            if cur is not old[fd]:
+                cur.flush()
+                cur.close()
+                setattr(sys, name, old[fd])
+            os.dup2(saved[fd], fd)
+            os.close(saved[fd])
+        os.close(null)
+
+
 def _spawn_probe(env: dict[str, str] | None) -> subprocess.Popen:
+    ensure_runtime_dir()
     run_env = dict(os.environ if env is None else env)
     run_env.setdefault("EGL_PLATFORM", "surfaceless")
     return subprocess.Popen([sys.executable, "-c", _PROBE_CODE], env=run_env, stdout=subprocess.PIPE,
@@ -115,6 +188,7 @@ def _failure_reason(rc: int, output: str) -> str:
 
 def import_open3d():
     """open3d, imported quietly (safe before the probe: creating a renderer is what a broken EGL crashes on)."""
+    ensure_runtime_dir()
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -131,7 +205,8 @@ def _get_renderer(width: int, height: int):
         _renderer = None
         gc.collect()
     o3d = import_open3d()
-    _renderer = o3d.visualization.rendering.OffscreenRenderer(int(width), int(height))
+    with quiet_native():
+        _renderer = o3d.visualization.rendering.OffscreenRenderer(int(width), int(height))
     _renderer_size = (width, height)
     return _renderer
 

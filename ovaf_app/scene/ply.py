@@ -63,18 +63,25 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
         parts = line.split()
         if not parts:
             continue
-        if parts[0] == "format":
-            fmt = parts[1]
-        elif parts[0] == "element":
-            cur = (parts[1], int(parts[2]), [])
-            elements.append(cur)
-        elif parts[0] == "property" and cur is not None:
-            if parts[1] == "list":
-                cur[2].append((parts[4], None))
-            else:
-                if parts[1] not in _PLY_TYPES:
-                    raise InputError(p, f"unknown PLY property type {parts[1]!r}")
-                cur[2].append((parts[2], _PLY_TYPES[parts[1]]))
+        try:
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                cur = (parts[1], int(parts[2]), [])
+                if cur[1] < 0:
+                    raise ValueError
+                elements.append(cur)
+            elif parts[0] == "property" and cur is not None:
+                if parts[1] == "list":
+                    cur[2].append((parts[4], None))
+                else:
+                    if parts[1] not in _PLY_TYPES:
+                        raise InputError(p, f"unknown PLY property type {parts[1]!r}")
+                    cur[2].append((parts[2], _PLY_TYPES[parts[1]]))
+        except (IndexError, ValueError):
+            raise InputError(p, f"malformed PLY header line {line[:60]!r}") from None
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(p, f"unknown PLY format {fmt!r}")
     if not elements or elements[0][0] != "vertex":
         raise InputError(p, "PLY has no leading vertex element")
     _, n, props = elements[0]
@@ -85,7 +92,10 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
         ncol = len(props)
         if len(body) < n * ncol:
             raise InputError(p, f"truncated: expected {n} vertices")
-        arr = np.array(body[: n * ncol], dtype=np.float64).reshape(n, ncol)
+        try:
+            arr = np.array(body[: n * ncol], dtype=np.float64).reshape(n, ncol)
+        except ValueError:
+            raise InputError(p, "ASCII PLY holds a value that is not a number") from None
         return {name: arr[:, i].astype(t) for i, (name, t) in enumerate(props)}
     endian = "<" if fmt == "binary_little_endian" else ">"
     dtype = np.dtype([(name, endian + t) for name, t in props])

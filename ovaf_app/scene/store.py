@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, OvafError
-from ..io_utils import atomic_dir, read_json
+from ..io_utils import atomic_dir, check_input_file, read_json
+from . import schema
 from .fusion import FusionConfig, VoxelAccumulator, finish, reduce_frame
 from .model import Frame, FrameSkipped, Intrinsics, PointCloud, Scene
 from .ply import read_cloud_ply, write_cloud_ply
@@ -53,6 +54,7 @@ def _imwrite(path: Path, img: np.ndarray) -> None:
 
 
 def _imread(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    check_input_file(path, "image")  # a FIFO would block the decoder
     img = cv2.imread(str(path), flags)
     if img is None:
         raise InputError(path, "unreadable or missing image")
@@ -189,10 +191,9 @@ class SceneStore:
         meta_path = self.path / "scene.json"
         if not meta_path.is_file():
             raise InputError(self.path, "not a scene folder (no scene.json); run `ovaf ingest` first")
-        self.meta: dict[str, Any] = read_json(meta_path)
-        if self.meta.get("format") != FORMAT or int(self.meta.get("version", 0)) > VERSION:
-            raise InputError(meta_path, f"unsupported scene format {self.meta.get('format')!r} v{self.meta.get('version')}")
+        self.meta: dict[str, Any] = schema.check_scene_meta(meta_path, read_json(meta_path), FORMAT, VERSION)
         self._cloud: PointCloud | None = None
+        self._parts: list[dict[str, Any]] | None = None
 
     # --- identity -----------------------------------------------------------------------------
     @property
@@ -211,7 +212,12 @@ class SceneStore:
     # --- cloud --------------------------------------------------------------------------------
     def cloud(self) -> PointCloud:
         if self._cloud is None:
-            self._cloud = PointCloud(*read_cloud_ply(self.path / self.meta["cloud"]["file"]))
+            ply = check_input_file(self.path / self.meta["cloud"]["file"], "cloud file")
+            cloud = PointCloud(*read_cloud_ply(ply))
+            want = self.meta["cloud"].get("points")
+            if want is not None and len(cloud) != want:
+                raise InputError(ply, f"has {len(cloud)} points, scene.json says {want}")
+            self._cloud = cloud
         return self._cloud
 
     # --- frames -------------------------------------------------------------------------------
@@ -229,12 +235,18 @@ class SceneStore:
         rgb = _imread(self.path / rec["color"], cv2.IMREAD_COLOR)
         depth = _imread(self.path / rec["depth"]).astype(np.float32) / scale
         conf = _imread(self.path / rec["confidence"]) if rec.get("confidence") else None
+        K_color, K_depth = Intrinsics.from_dict(rec["color_intrinsics"]), Intrinsics.from_dict(rec["depth_intrinsics"])
+        for name, img, K in (("color", rgb, K_color), ("depth", depth, K_depth), ("confidence", conf, K_depth)):
+            if img is not None and img.shape[:2] != (K.height, K.width):
+                raise InputError(self.path / rec[name], f"is {img.shape[1]}x{img.shape[0]}, scene.json frame "
+                                                        f"{rec['id']} says {K.width}x{K.height}")
+        if depth.ndim != 2:
+            raise InputError(self.path / rec["depth"], "depth image must have one channel")
         files = {"color": str(self.path / rec["color"])}
         if scale == DEPTH_SCALE:  # already in the stored format: a re-write copies the files
             files["depth"] = str(self.path / rec["depth"])
-        return Frame(int(rec["id"]), rgb, depth, np.array(rec["pose"], np.float64).reshape(4, 4),
-                     Intrinsics.from_dict(rec["color_intrinsics"]), Intrinsics.from_dict(rec["depth_intrinsics"]),
-                     conf, rec.get("name", ""), files)
+        return Frame(int(rec["id"]), rgb, depth, np.array(rec["pose"], np.float64).reshape(4, 4), K_color, K_depth,
+                     conf, str(rec.get("name", "")), files)
 
     def iter_frames(self, stride: int = 1, max_frames: int | None = None) -> Iterator[Frame]:
         idx = list(range(0, len(self), max(1, stride)))[: max_frames or None]
@@ -252,20 +264,23 @@ class SceneStore:
 
     def gt_parts(self) -> list[dict[str, Any]]:
         """labels.json "parts": [{"id", "object", "instance", "part", "affordance", "description"}, ...]."""
-        data = read_json(self.path / "labels.json")
-        if not isinstance(data, dict) or not isinstance(data.get("parts"), list):
-            raise InputError(self.path / "labels.json", "expected an object with a 'parts' list")
-        return data["parts"]
+        if self._parts is None:
+            p = self.path / "labels.json"
+            self._parts = schema.check_parts(p, read_json(p))
+        return self._parts
+
+    def part_id_set(self) -> set[int]:
+        return {int(p["id"]) for p in self.gt_parts()}
 
     def gt_part_ids(self) -> np.ndarray:
-        p = self.path / "part_ids.npy"
+        """(N,) int32 part id per cloud point (-1 none), each an id of labels.json."""
+        p = check_input_file(self.path / "part_ids.npy", "part id array")
+        schema.check_part_ids_header(p, len(self.cloud()))  # before allocating what the header claims
         try:
             ids = np.load(p, allow_pickle=False)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError) as exc:
             raise InputError(p, f"cannot read ({exc})") from None
-        if ids.shape != (len(self.cloud()),):
-            raise InputError(p, f"has {ids.shape} entries, cloud has {len(self.cloud())} points")
-        return ids.astype(np.int32)
+        return schema.check_part_ids(p, ids, self.part_id_set())
 
     def gt_part_mask(self, frame_id: int) -> np.ndarray | None:
         """Per-frame part-id image (int32, -1 = none) when the scene ships 2D masks."""
@@ -277,9 +292,6 @@ class SceneStore:
     def queries(self, path: str | Path | None = None) -> list[dict[str, Any]]:
         """[{"text": str, "targets": [part ids]}, ...] from the scene's queries.json or another file."""
         p = Path(path) if path else self.path / "queries.json"
-        data = read_json(p)
-        if not isinstance(data, list) or not all(isinstance(q, dict) and isinstance(q.get("text"), str)
-                                                 and isinstance(q.get("targets"), list) for q in data):
-            raise InputError(p, "expected a list of {\"text\": str, \"targets\": [part ids]}")
-        return data
+        known = self.part_id_set() if (self.path / "labels.json").is_file() else None
+        return schema.check_queries(p, read_json(p), known)
 

@@ -42,14 +42,14 @@ def open_capture(src: Path, fmt: str = "auto", stride: int = 1, max_frames: int 
 
 
 def ingest_capture(src: Path, out: Path, fmt: str = "auto", fusion: FusionConfig | None = None, stride: int = 1,
-                   max_frames: int | None = None, progress: bool = False) -> Path:
+                   max_frames: int | None = None, progress: bool = False, overwrite: bool = True) -> Path:
     """Read a capture and write its scene folder atomically (nothing is left at `out` on failure)."""
     from ..store import write_scene
 
     scene = open_capture(src, fmt, stride, max_frames)
     if not progress:
-        return write_scene(scene, out, fusion)
+        return write_scene(scene, out, fusion, overwrite=overwrite)
     from tqdm import tqdm
 
     with tqdm(total=len(scene), desc=f"ingest {scene.name}", unit="frame", disable=None) as bar:
-        return write_scene(scene, out, fusion, on_frame=lambda _i: bar.update(1))
+        return write_scene(scene, out, fusion, on_frame=lambda _i: bar.update(1), overwrite=overwrite)

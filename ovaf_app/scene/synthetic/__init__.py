@@ -56,7 +56,7 @@ def _png(img: np.ndarray) -> bytes:
 
 def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConfig | None = None,
                    num_frames: int | None = None, width: int = 640, height: int = 480, progress: bool = True,
-                   noise: NoiseConfig | None = None) -> Path:
+                   noise: NoiseConfig | None = None, overwrite: bool = True) -> Path:
     """Render, fuse and write the synthetic scene `kind` (kitchen|lab) with layout `seed` to `out`."""
     from tqdm import tqdm
 
@@ -113,6 +113,7 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
                   {"gravity_align": np.eye(4).tolist()})
     bar = tqdm(total=n, desc="writing scene", unit="frame", disable=None if progress else True)
     try:
-        return write_scene(scene, out, fusion, color_ext=".png", extra_files=extra, on_frame=lambda _i: bar.update())
+        return write_scene(scene, out, fusion, color_ext=".png", extra_files=extra, on_frame=lambda _i: bar.update(),
+                           overwrite=overwrite)
     finally:
         bar.close()
