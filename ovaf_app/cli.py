@@ -52,6 +52,19 @@ def _command_words(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    from .interrupts import install_signal_handlers, remove_staged
+
+    restore = install_signal_handlers()  # first: a signal while modules load is one line too
+    try:
+        return _main(argv, remove_staged)
+    except KeyboardInterrupt as exc:  # before a command ran (parsing, imports)
+        print(f"ovaf: interrupted ({signal.Signals(getattr(exc, 'signum', 2)).name})", file=sys.stderr)
+        return 128 + getattr(exc, "signum", 2)
+    finally:
+        restore()
+
+
+def _main(argv: list[str], remove_staged) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     parser = build_parser()
@@ -71,9 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads)
     from .errors import OvafError
-    from .interrupts import install_signal_handlers, remove_staged
 
-    restore = install_signal_handlers()
     ok = False
     try:
         code = int(importlib.import_module(f"ovaf_app.commands.{args.command}").run(args) or 0)
@@ -103,4 +114,3 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if not ok:
             remove_staged()
-        restore()

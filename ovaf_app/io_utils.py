@@ -187,6 +187,16 @@ def _unwritable(target: Path, exc: OSError) -> OSError:
     return type(exc)(exc.errno, f"cannot write ({exc.strerror or exc})", str(target))
 
 
+def _hold() -> None:
+    """Fault injection for tests: $OVAF_HOLD_STAGED_S seconds with every output staged and none renamed yet
+    (the moment a signal or a concurrent writer does most harm)."""
+    hold = os.environ.get("OVAF_HOLD_STAGED_S")
+    if hold:
+        import time
+
+        time.sleep(float(hold))
+
+
 def _make_parents(folder: Path) -> list[Path]:
     """mkdir -p; returns the folders it made (deepest last) so a failed write can remove them again."""
     made = []
@@ -286,6 +296,7 @@ def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterat
             _track(s)
             staged.append(s)
         yield staged
+        _hold()
         with _signals_deferred(), _folders_locked({t.parent for t in targets}):
             for t in targets:
                 _check_target(t, replace)
@@ -326,6 +337,7 @@ def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     done = False
     try:
         yield tmp
+        _hold()
         with _signals_deferred(), _folders_locked({target.parent}):
             _commit_dir(tmp, target, overwrite)
             done = True

@@ -31,10 +31,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     from ..io_utils import check_apart, check_output_folder
 
-    # --force replaces only a scene folder; the capture read is never written.
-    check_output_folder(out, args.force, marker="scene.json")
+    # The capture read is never written; --force replaces only a scene folder.
     if args.src and not args.synthetic:
         check_apart([out], [args.src])
+    check_output_folder(out, args.force, marker="scene.json")
     # `not x > 0` (rather than x <= 0) also refuses NaN; --max-depth inf means no limit.
     if not (0 < args.voxel < float("inf")) or args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
         raise OvafError("--voxel must be a finite number > 0, --stride >= 1 and --max-frames >= 1")

@@ -189,7 +189,7 @@ class SceneStore:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         meta_path = self.path / "scene.json"
-        if not meta_path.is_file():
+        if not os.path.lexists(meta_path):
             raise InputError(self.path, "not a scene folder (no scene.json); run `ovaf ingest` first")
         self.meta: dict[str, Any] = schema.check_scene_meta(meta_path, read_json(meta_path), FORMAT, VERSION)
         self._cloud: PointCloud | None = None
