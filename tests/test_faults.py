@@ -241,6 +241,25 @@ def test_ingest_name_too_long_or_parent_a_file_refused_before_work(capsys, world
     fails(capsys, world, tmp_path, ["ingest", world.capture, "--out", f / "scene"], f)
 
 
+@pytest.mark.parametrize("damage", ["intrinsics", "poses", "fifo", "zip"])
+def test_ingest_bad_capture_files(capsys, world, tmp_path, damage):
+    src = tmp_path / "cap"
+    shutil.copytree(world.capture, src)
+    named = src
+    if damage == "intrinsics":
+        named = src / "camera-intrinsics.txt"
+        named.write_text("garbage")
+    elif damage == "poses":
+        for pose in src.glob("*.pose.txt"):
+            pose.write_text("1 2 nan")
+    elif damage == "fifo":
+        named = src = fifo(tmp_path / "pipe")
+    else:
+        named = src = tmp_path / "bad.r3d"
+        src.write_bytes(b"PK not a zip")
+    fails(capsys, world, tmp_path, ["ingest", src, "--out", tmp_path / "scene"], named)
+
+
 # --- label --------------------------------------------------------------------------------------------
 def test_label_rerun_special_or_inside_input_refused(capsys, world, tmp_path):
     p = fifo(tmp_path / "l.rrd")

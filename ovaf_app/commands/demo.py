@@ -37,6 +37,7 @@ def _app(*args: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from ..eval.metrics import evaluate
+    from ..io_utils import atomic_path
     from ..pipeline import ensure_field, ensure_sample_scene, sample_field_path
     from ..query.engine import QueryEngine
     from ..query.export import write_region_only_ply, write_region_ply, write_results_json, write_targets_json
@@ -66,8 +67,10 @@ def run(args: argparse.Namespace) -> int:
     if store.has_ground_truth:
         queries = store.queries()
         report = evaluate(store, engine.run([q["text"] for q in queries]), queries)
-        (out / "eval.json").write_text(json.dumps(report, indent=1, default=float))
-        (out / "eval.md").write_text(_markdown(store.name, report))
+        with atomic_path(out / "eval.json") as tmp:
+            tmp.write_text(json.dumps(report, indent=1, default=float))
+        with atomic_path(out / "eval.md") as tmp:
+            tmp.write_text(_markdown(store.name, report))
         print(_markdown(store.name, report))
 
     shots = []
@@ -79,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
             for png in shots:  # JPEG copies keep the repository small (docs/images is committed)
                 import cv2
 
-                cv2.imwrite(str(dest / (png.stem + ".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 88])
+                ok, buf = cv2.imencode(".jpg", cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 88])
+                if ok:
+                    with atomic_path(dest / (png.stem + ".jpg")) as tmp:
+                        tmp.write_bytes(buf.tobytes())
     print(f"demo: {len(results)} queries, {len(shots)} screenshots, outputs in {out} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
