@@ -64,9 +64,9 @@ def signals_deferred() -> Iterator[None]:
         yield
     finally:
         _defer -= 1
-        if _defer == 0 and _pending is not None:
+        if _defer == 0 and _pending is not None:  # delivered again, to the main thread's handler
             signum, _pending = _pending, None
-            _on_signal(signum, None)
+            signal.raise_signal(signum)
 
 
 def track(path: Path) -> None:

@@ -286,15 +286,16 @@ def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterat
     made: list[Path] = []
     done = False
     try:
-        for t in targets:
-            try:
-                made += _make_parents(t.parent)
-                s = staging_path(t)
-                os.close(os.open(s, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
-            except OSError as exc:
-                raise _unwritable(t, exc) from None
-            _track(s)
-            staged.append(s)
+        with _signals_deferred():  # a staging file exists only once it is tracked for removal
+            for t in targets:
+                try:
+                    made += _make_parents(t.parent)
+                    s = staging_path(t)
+                    os.close(os.open(s, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+                except OSError as exc:
+                    raise _unwritable(t, exc) from None
+                _track(s)
+                staged.append(s)
         yield staged
         _hold()
         with _signals_deferred(), _folders_locked({t.parent for t in targets}):
@@ -326,25 +327,28 @@ def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     writers: the last to finish wins, whole (each moves what is there aside and renames its own in)."""
     target = Path(path)
     made: list[Path] = []
-    try:
-        made = _make_parents(target.parent)
-        tmp = staging_path(target)
-        os.mkdir(tmp)
-    except OSError as exc:
-        _unmake(made)
-        raise _unwritable(target, exc) from None
-    _track(tmp)
+    tmp: Path | None = None
     done = False
     try:
+        with _signals_deferred():  # the staging folder exists only once it is tracked for removal
+            try:
+                made = _make_parents(target.parent)
+                tmp = staging_path(target)
+                os.mkdir(tmp)
+            except OSError as exc:
+                tmp = None
+                raise _unwritable(target, exc) from None
+            _track(tmp)
         yield tmp
         _hold()
         with _signals_deferred(), _folders_locked({target.parent}):
             _commit_dir(tmp, target, overwrite)
             done = True
     finally:
-        _untrack(tmp)
-        if os.path.lexists(tmp):
-            _remove(tmp)
+        if tmp is not None:
+            _untrack(tmp)
+            if os.path.lexists(tmp):
+                _remove(tmp)
         if not done:
             _unmake(made)
 
