@@ -1,6 +1,6 @@
 """The one output writer: every file or folder a command writes goes through here.
 
-Rules (docs/ARCHITECTURE.md, "Outputs"):
+Rules (docs/ARCHITECTURE.md, "Outputs and faults"):
 - Checked before any work (`check_writable`, `check_output_folder`, `check_apart`): the final name fits the file
   system (length, an existing folder on its way that takes new files); an existing target that is not a regular
   file (FIFO, device, socket, folder) is refused even with --force; an existing file needs --force; no output
@@ -28,7 +28,9 @@ from typing import Any, Iterable, Iterator
 
 from .errors import InputError, OvafError
 from .interrupts import Interrupted, install_signal_handlers, remove_staged  # noqa: F401 (re-exported)
-from .interrupts import remove_path as _remove, signals_deferred as _signals_deferred, track as _track, untrack as _untrack
+from .interrupts import remove_path as _remove, signals_deferred as _signals_deferred
+from .interrupts import track as _track, untrack as _untrack
+
 
 def _name_max(folder: Path) -> int:
     try:
@@ -59,7 +61,7 @@ def _is_utf8(b: bytes) -> bool:
 
 def _nearest_folder(p: Path) -> Path:
     anc = p.parent
-    while not anc.exists() and anc != anc.parent:
+    while _stat(anc) is None and anc != anc.parent:  # (Path.exists raises on a name that is too long)
         anc = anc.parent
     return anc
 
@@ -201,7 +203,7 @@ def _make_parents(folder: Path) -> list[Path]:
     """mkdir -p; returns the folders it made (deepest last) so a failed write can remove them again."""
     made = []
     q = folder
-    while not q.exists() and q != q.parent:
+    while _stat(q) is None and q != q.parent:
         made.append(q)
         q = q.parent
     folder.mkdir(parents=True, exist_ok=True)

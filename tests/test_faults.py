@@ -547,6 +547,48 @@ def test_gui_bad_field_refused_before_the_window(capsys, world, tmp_path):
     fails(capsys, world, tmp_path, ["gui", world.capture, "--quit"], world.capture)
 
 
+def test_bench_report_onto_a_device_refused_before_measuring(capsys, world, tmp_path):
+    fails(capsys, world, tmp_path, ["bench", "--json", "/dev/null", "--only", "ingest", "--quick"], "/dev/null")
+
+
+# --- the writer itself: interleaved writers of one folder or file --------------------------------------
+def test_interleaved_folder_writers_last_wins_whole_or_later_fails(tmp_path):
+    from ovaf_app.errors import OvafError
+    from ovaf_app.io_utils import atomic_dir
+
+    out = tmp_path / "scene"
+    with atomic_dir(out) as a:
+        (a / "who").write_text("A")
+        with atomic_dir(out) as b:
+            (b / "who").write_text("B")
+    assert (out / "who").read_text() == "A" and sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
+    with pytest.raises(OvafError, match="already exists"):
+        with atomic_dir(tmp_path / "s2", overwrite=False) as a:
+            (a / "who").write_text("A")
+            with atomic_dir(tmp_path / "s2", overwrite=False) as b:
+                (b / "who").write_text("B")
+    assert (tmp_path / "s2" / "who").read_text() == "B"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s2", "scene"]
+
+
+def test_interleaved_file_writers_and_a_fifo_appearing_meanwhile(tmp_path):
+    from ovaf_app.errors import InputError, OvafError
+    from ovaf_app.io_utils import staged_outputs
+
+    out = tmp_path / "r.json"
+    with pytest.raises(OvafError, match="another process wrote it meanwhile"):
+        with staged_outputs([out], replace=False) as (a,):
+            a.write_text("A")
+            with staged_outputs([out], replace=False) as (b,):
+                b.write_text("B")
+    assert out.read_text() == "B"
+    with pytest.raises(InputError, match="FIFO"):
+        with staged_outputs([tmp_path / "p"], replace=True) as (a,):
+            a.write_text("A")
+            os.mkfifo(tmp_path / "p")  # appears while the output is staged: still never replaced
+    assert (tmp_path / "p").is_fifo() and sorted(p.name for p in tmp_path.iterdir()) == ["p", "r.json"]
+
+
 # --- subprocesses: signals, concurrent writers, the window, the renderer ----------------------------------
 @pytest.mark.parametrize("sig,existing", [(signal.SIGINT, False), (signal.SIGTERM, True)], ids=["int", "term-force"])
 def test_ingest_signal_while_staged_leaves_nothing(world, tmp_path, sig, existing):

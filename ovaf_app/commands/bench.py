@@ -11,7 +11,7 @@ from pathlib import Path
 
 from ..benchmarks import SECTIONS
 from ..errors import OvafError
-from ..io_utils import write_json
+from ..io_utils import check_writable, write_json
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,6 +42,8 @@ def _run_section(name: str, quick: bool, out_dir: Path) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.json:
+        check_writable(args.json, True)  # the report is rewritten, but never onto a FIFO, device or folder
     out_dir = Path(args.json).parent if args.json else Path("out")  # plots land next to the JSON
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
