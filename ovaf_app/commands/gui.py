@@ -117,5 +117,13 @@ def run(args: argparse.Namespace) -> int:
     from ..render.offscreen import ensure_runtime_dir, quiet_native
 
     ensure_runtime_dir()
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        # The event loop runs in C++, where a Python handler would wait for the next callback: SIGTERM and
+        # SIGHUP end the window at once, as they did before the CLI installed its handlers.
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_DFL)
     with quiet_native():  # the renderer's banner and notes; the app's own errors still reach stderr
         return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample)
