@@ -2,6 +2,8 @@
 
   ovaf eval SCENE --field FIELD [--queries FILE] [--json OUT]   per-query IoU/precision/recall, mIoU etc.
   ovaf eval --benchmark [--scenes kitchen,lab] [--out DIR] [--seeds N]   Table-1 style comparison, plots, JSON
+  ovaf eval SCENE --field FIELD --scenefun3d-submission DIR [--visit-id ID]   SceneFun3D benchmark submission
+  ovaf eval SCENE --scenefun3d-gt DIR [--visit-id ID]    its ground-truth files (eval/scenefun3d.py)
 """
 from __future__ import annotations
 
@@ -28,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="benchmark: also train the full field with seeds 1..N-1 and report the spread (default 1)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
+    p.add_argument("--scenefun3d-submission", metavar="DIR",
+                   help="also write the answers as a SceneFun3D affordance-grounding submission into DIR")
+    p.add_argument("--scenefun3d-gt", metavar="DIR", help="write the scene's SceneFun3D ground-truth files into DIR")
+    p.add_argument("--visit-id", metavar="ID", help="visit id naming the SceneFun3D files (default: the scene's own)")
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -47,35 +53,66 @@ def _benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenefun3d_gt(args: argparse.Namespace, store, queries: list, visit: str) -> None:
+    from ..eval.scenefun3d import write_ground_truth
+
+    files = write_ground_truth(store, queries, args.scenefun3d_gt, visit, force=args.force)
+    print(f"wrote {len(files)} SceneFun3D ground-truth files into {args.scenefun3d_gt}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.benchmark:
         return _benchmark(args)
-    if not args.scene or not args.field:
+    sf3d = args.scenefun3d_submission or args.scenefun3d_gt
+    if not args.scene or not (args.field or args.scenefun3d_gt):
         raise OvafError("give SCENE and --field FIELD (or --benchmark)")
     from ..io_utils import check_writable, write_json
     from ..scene.store import SceneStore
 
     if args.json:
         check_writable(args.json, args.force)
+    if args.scenefun3d_submission and args.scenefun3d_gt and \
+            Path(args.scenefun3d_submission).resolve() == Path(args.scenefun3d_gt).resolve():
+        raise OvafError("--scenefun3d-submission and --scenefun3d-gt must be different folders")
     store = SceneStore(args.scene)
-    if not store.has_ground_truth:
+    if not store.has_ground_truth and not args.scenefun3d_submission:
         raise OvafError(f"{store.path}: scene has no ground truth (labels.json + part_ids.npy) to evaluate against")
     queries = store.queries(args.queries)
     if not queries:
         raise OvafError(f"{args.queries or store.path / 'queries.json'}: no queries")
+    visit = None
+    if sf3d:
+        from ..eval.scenefun3d import check_visit_id
+
+        visit = check_visit_id(args.visit_id, store)
+    if args.scenefun3d_gt:
+        _scenefun3d_gt(args, store, queries, visit)
+        if not args.field:
+            return 0
 
     from ..eval.metrics import evaluate
     from ..query.engine import QueryEngine
 
     engine = QueryEngine(store, Path(args.field))
     results = engine.run([q["text"] for q in queries], threshold=args.threshold, top_k=args.top_k)
+    if args.scenefun3d_submission:
+        from ..eval.scenefun3d import write_submission
+
+        files = write_submission(store, results, queries, args.scenefun3d_submission, visit, force=args.force)
+        print(f"wrote a SceneFun3D submission of {len(files)} descriptions into {args.scenefun3d_submission}")
+        if not store.has_ground_truth:
+            return 0
+    from ..eval.scenefun3d import scene_ap
+
     report = evaluate(store, results, queries)
+    report.update(scene_ap(store, results, queries))
     for q in report["queries"]:
         grasp = "on part " if q["target_hit"] else "off part"
         print(f"{'ok ' if q['correct'] else 'bad'} IoU {100 * q['iou']:5.1f}  P {100 * q['precision']:5.1f}  "
               f"R {100 * q['recall']:5.1f}  target {grasp}  {q['query']}")
     print(f"{store.name}: mIoU {report['mIoU']:.1f}  mPrec {report['mPrec']:.1f}  mRec {report['mRec']:.1f}  "
           f"accuracy {report['accuracy']:.2f}  targets on part {report['target_accuracy']:.2f}  "
+          f"AP {report['AP']:.1f}  AP50 {report['AP50']:.1f}  AP25 {report['AP25']:.1f}  "
           f"({report['n_queries']} queries)")
     if args.json:
         write_json(args.json, report)

@@ -113,8 +113,12 @@ def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: st
 
 
 def evaluate_engine(engine, store: SceneStore, queries: list[dict]) -> tuple[dict[str, Any], list]:
+    from .scenefun3d import scene_ap
+
     results = engine.run([q["text"] for q in queries])
-    return evaluate(store, results, queries), results
+    metrics = evaluate(store, results, queries)
+    metrics.update(scene_ap(store, results, queries))  # AP / AP50 / AP25 as the SceneFun3D benchmark scores them
+    return metrics, results
 
 
 def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[float, ...], progress: bool,
@@ -237,6 +241,7 @@ def markdown_table(report: dict[str, Any]) -> str:
     lines = ["# ovaf benchmark", "", "mIoU / mPrec / mRec in percent, instruction accuracy 0..1 "
              "(best region > 50 % on an acceptable part), grasp: the best region's grasp target lies on an "
              "acceptable part (within 1.5 voxels), 0..1. Default simulated-perception noise.", "", *rows, ""]
+    lines += ap_table(report)
     spread = [s for s in report["scenes"] if s.get("seeds")]
     if spread:
         lines += ["## Seed spread of the full field", "",
@@ -280,6 +285,24 @@ def markdown_table(report: dict[str, Any]) -> str:
                       for r in s["noise_curve"]]
             lines.append("")
     return "\n".join(lines)
+
+
+def ap_table(report: dict[str, Any]) -> list[str]:
+    """Markdown lines: mIoU beside the SceneFun3D benchmark's instance AP / AP50 / AP25 (eval/ap.py)."""
+    scenes = [s for s in report["scenes"] if any("AP" in r for r in s["methods"].values())]
+    if not scenes:
+        return []
+    lines = ["## Instance AP (SceneFun3D affordance-grounding definition)", "",
+             "Regions as instances, confidence = mean score; AP over IoU 0.50-0.90, AP50, AP25, in percent.", "",
+             "| Method | " + " | ".join(f"{s['scene']} mIoU | {s['scene']} AP | {s['scene']} AP50 | {s['scene']} AP25"
+                                      for s in scenes) + " |", "|---|" + "---:|" * (4 * len(scenes))]
+    for m in scenes[0]["methods"]:
+        cells = []
+        for s in scenes:
+            r = s["methods"].get(m) or {}
+            cells += [f"{r[k]:.1f}" if k in r else "-" for k in ("mIoU", "AP", "AP50", "AP25")]
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _savefig(fig, path: Path) -> None:
