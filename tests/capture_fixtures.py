@@ -213,8 +213,16 @@ def make_sevenscenes(out: Path, rm: Room | None = None, n: int = 4, size=(96, 72
 
 # --- SceneFun3D -------------------------------------------------------------------------------------
 def make_scenefun3d(root: Path, rm: Room | None = None, n: int = 3, visit: str = "420673", video: str = "42445198",
-                    size=(96, 72), points: int = 6000) -> tuple[Path, dict]:
-    """A visit folder; returns (path, info with 'poses', 'xyz', 'annotations')."""
+                    size=(96, 72), points: int = 6000, transform: np.ndarray | None = None,
+                    clutter: int = 0) -> tuple[Path, dict]:
+    """A visit folder; returns (path, info with 'poses', 'xyz', 'annotations').
+
+    `transform` (4x4, laser scan -> ARKit coordinates, as the toolkit's <video_id>_transform.npy) adds the
+    low-resolution ARKit stream (lowres_wide, lowres_depth, confidence, lowres_wide_intrinsics, lowres_poses.traj
+    in ARKit coordinates, 1 ms off the hires timestamps). `clutter` > 0 puts that many points outside the room at
+    the start of the scan and writes a crop mask dropping them (annotation indices shift by `clutter`); info then
+    has 'scan_xyz' (the whole scan) and 'keep'.
+    """
     from ovaf_app.scene.ply import write_ply
 
     rm = rm or room()
@@ -223,13 +231,19 @@ def make_scenefun3d(root: Path, rm: Room | None = None, n: int = 3, visit: str =
     for d in ("hires_wide", "hires_depth", "hires_wide_intrinsics"):
         (vdir / d).mkdir(parents=True, exist_ok=True)
     xyz = sample_surface(rm, points)
-    rgb = np.full((len(xyz), 3), 180, np.uint8)
-    write_ply(out / f"{visit}_laser_scan.ply", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+    scan = xyz
+    if clutter:
+        junk = np.random.default_rng(1).uniform((5.0, -1.0, 0.0), (6.0, 1.0, 1.0), (clutter, 3)).astype(np.float32)
+        scan = np.concatenate([junk, xyz])
+        keep = np.r_[np.zeros(clutter, bool), np.ones(len(xyz), bool)]
+        np.save(out / f"{visit}_crop_mask.npy", keep)
+    rgb = np.full((len(scan), 3), 180, np.uint8)
+    write_ply(out / f"{visit}_laser_scan.ply", {"x": scan[:, 0], "y": scan[:, 1], "z": scan[:, 2],
                                                 "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]})
     (x0, y0, z0), (x1, y1, z1) = CUBE
-    top = np.flatnonzero((np.abs(xyz[:, 2] - z1) < 1e-4) & (xyz[:, 0] > x0) & (xyz[:, 0] < x1))
-    front = np.flatnonzero(np.abs(xyz[:, 0] - x0) < 1e-4)
-    floor = np.flatnonzero(np.abs(xyz[:, 2]) < 1e-4)[:50]
+    top = np.flatnonzero((np.abs(xyz[:, 2] - z1) < 1e-4) & (xyz[:, 0] > x0) & (xyz[:, 0] < x1)) + clutter
+    front = np.flatnonzero(np.abs(xyz[:, 0] - x0) < 1e-4) + clutter
+    floor = np.flatnonzero(np.abs(xyz[:, 2]) < 1e-4)[:50] + clutter
     annotations = [{"annot_id": "a-top", "indices": top.tolist(), "label": "tip_push"},
                    {"annot_id": "a-front", "indices": front.tolist(), "label": "hook_pull"},
                    {"annot_id": "a-excl", "indices": floor.tolist(), "label": "exclude"}]
@@ -252,4 +266,31 @@ def make_scenefun3d(root: Path, rm: Room | None = None, n: int = 3, visit: str =
         aa = cv2.Rodrigues(w2c[:3, :3])[0].ravel()
         lines.append(" ".join(f"{v:.9f}" for v in [ts, *aa, *w2c[:3, 3]]))
     (vdir / "hires_poses.traj").write_text("\n".join(lines) + "\n")
-    return out, {"poses": poses, "xyz": xyz, "annotations": annotations}
+    info = {"poses": poses, "xyz": xyz, "annotations": annotations}
+    if clutter:
+        info.update(scan_xyz=scan, keep=keep)
+    if transform is not None:
+        _scenefun3d_lowres(vdir, rm, video, poses, np.asarray(transform, np.float64), size)
+    return out, info
+
+
+def _scenefun3d_lowres(vdir: Path, rm: Room, video: str, poses: list[np.ndarray], T: np.ndarray, size) -> None:
+    """The ARKit stream of one video: poses in ARKit coordinates (T @ laser-frame pose) and the transform file."""
+    for d in ("lowres_wide", "lowres_depth", "lowres_wide_intrinsics", "confidence"):
+        (vdir / d).mkdir(parents=True, exist_ok=True)
+    np.save(vdir / f"{video}_transform.npy", T)
+    K = K_of(*size, f_rel=0.8)
+    lines = []
+    for i, c2w in enumerate(poses):
+        ts = 100.001 + 0.1 * i
+        stem = f"{video}_{ts:.3f}"
+        depth, rgb = render(rm, K, *size, c2w)
+        _png(vdir / "lowres_wide" / f"{stem}.png", rgb)
+        _png(vdir / "lowres_depth" / f"{stem}.png", _mm(depth))
+        _png(vdir / "confidence" / f"{stem}.png", np.full(depth.shape, 2, np.uint8))
+        (vdir / "lowres_wide_intrinsics" / f"{stem}.pincam").write_text(
+            f"{size[0]} {size[1]} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+        w2c = np.linalg.inv(T @ c2w)
+        aa = cv2.Rodrigues(w2c[:3, :3])[0].ravel()
+        lines.append(" ".join(f"{v:.9f}" for v in [ts, *aa, *w2c[:3, 3]]))
+    (vdir / "lowres_poses.traj").write_text("\n".join(lines) + "\n")
