@@ -116,3 +116,14 @@ def test_benchmark_table_shows_ap_beside_miou():
     md = markdown_table({"scenes": [{"scene": "kitchen", "methods": {"full": row, "fusion": {**row, "AP50": 12.0}}}]})
     assert "| kitchen mIoU | kitchen AP | kitchen AP50 | kitchen AP25 |" in md
     assert "| OVA field (full) | 61.2 | 21.0 | 44.4 | 66.7 |" in md and "| 12.0 |" in md
+
+
+def test_unusable_output_folder_fails_before_any_work(tmp_path, oracle, capsys):
+    store, field, qfile, _ = oracle
+    blocker = tmp_path / "sub"
+    blocker.write_text("not a folder")
+    rc = cli_main(["eval", str(store.path), "--field", str(tmp_path / "missing.ovaf"),
+                   "--scenefun3d-submission", str(blocker), "--visit-id", "7"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "not a folder" in err and len(err.strip().splitlines()) == 1  # the field is never opened
+    assert blocker.read_text() == "not a folder"

@@ -82,9 +82,12 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError(f"{args.queries or store.path / 'queries.json'}: no queries")
     visit = None
     if sf3d:
-        from ..eval.scenefun3d import check_visit_id
+        from ..eval.scenefun3d import check_out_dir, check_visit_id
 
         visit = check_visit_id(args.visit_id, store)
+        for out in (args.scenefun3d_submission, args.scenefun3d_gt):
+            if out:
+                check_out_dir(out, visit, args.force)  # before any work
     if args.scenefun3d_gt:
         _scenefun3d_gt(args, store, queries, visit)
         if not args.field:

@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError, OvafError
+from ..io_utils import check_can_create
 from ..query.result import QueryResult
 from ..scene.store import SceneStore
 from .ap import EXCLUDED, Description, average_precision
@@ -186,13 +187,23 @@ def _desc_ids(queries: Sequence[dict[str, Any]]) -> list[str]:
     return ids
 
 
-def _publish(staged: Path, out: Path, visit_id: str, force: bool) -> None:
-    """Move the staged files into `out` (masks first, description lists last); refuse to mix with an earlier
-    submission of the same visit unless `force` (then that visit's old files go first)."""
+def check_out_dir(out: str | Path, visit_id: str, force: bool) -> list[Path]:
+    """Fail early where `out` cannot take this visit's files: not a folder, not writable, or holding files of the
+    same visit (unless `force`). Returns those files."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "is a file, not a folder")
+    check_can_create(out / "probe")
     old = sorted(out.glob(f"{visit_id}_*.txt")) + sorted((out / "predicted_masks").glob(f"{visit_id}_*.txt"))
     if old and not force:
         raise OvafError(f"{old[0]}: files of visit {visit_id} already exist in {out} (use --force to replace them)")
-    for f in old:
+    return old
+
+
+def _publish(staged: Path, out: Path, visit_id: str, force: bool) -> None:
+    """Move the staged files into `out` (masks first, description lists last); refuse to mix with an earlier
+    submission of the same visit unless `force` (then that visit's old files go first)."""
+    for f in check_out_dir(out, visit_id, force):
         f.unlink()
     if (staged / "predicted_masks").is_dir():
         (out / "predicted_masks").mkdir(parents=True, exist_ok=True)
