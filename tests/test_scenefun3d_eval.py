@@ -80,7 +80,7 @@ def test_submission_and_ground_truth_files_rescore_to_the_reported_ap(tmp_path, 
             assert path == f"predicted_masks/420673_{d}_{k}.txt"
             masks.append(_decode_by_hand((sub / path).read_text(), n))
             conf.append(float(c))
-        assert all(m.any() for m in masks)
+        assert all(m.any() for m in masks) and conf == [round(1 / (k + 1), 6) for k in range(len(conf))]
         descs.append(Description(gt, masks, conf))
     again = average_precision(descs)
     for key in ("AP", "AP50", "AP25"):

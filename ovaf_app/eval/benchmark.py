@@ -293,7 +293,7 @@ def ap_table(report: dict[str, Any]) -> list[str]:
     if not scenes:
         return []
     lines = ["## Instance AP (SceneFun3D affordance-grounding definition)", "",
-             "Regions as instances, confidence = mean score; AP over IoU 0.50-0.90, AP50, AP25, in percent.", "",
+             "Regions as instances, confidence 1 / (1 + rank); AP over IoU 0.50-0.90, AP50, AP25, in percent.", "",
              "| Method | " + " | ".join(f"{s['scene']} mIoU | {s['scene']} AP | {s['scene']} AP50 | {s['scene']} AP25"
                                       for s in scenes) + " |", "|---|" + "---:|" * (4 * len(scenes))]
     for m in scenes[0]["methods"]:

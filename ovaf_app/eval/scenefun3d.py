@@ -12,8 +12,8 @@ Masks and ground truth index the laser scan: the scene's cloud.ply points, or, f
 cloud was cropped (scene.json source "laser_scan_points", extra file SCAN_INDEX_FILE mapping each cloud point to
 its scan index), the full scan, with points outside the crop 0.
 desc_id = the query's "desc_id" when present, else its 0-based index in queries.json. One instance per target
-part; EXCLUDE_FILE (bool per cloud point, optional) marks the excluded points. Each region's confidence is the
-mean combined score of its points (the same numbers the files hold, so `scene_ap` equals the official scores).
+part; EXCLUDE_FILE (bool per cloud point, optional) marks the excluded points. A region's confidence is
+1 / (1 + its rank) (the same numbers the files hold, so `scene_ap` equals the official scores).
 """
 from __future__ import annotations
 
@@ -110,14 +110,8 @@ def instance_ids(part_ids: np.ndarray, excluded: np.ndarray, targets: Sequence[i
 
 
 def region_confidences(result: QueryResult) -> list[float]:
-    """Per region (best first): mean combined score of its points, rounded as written (6 decimals)."""
-    s = np.asarray(result.scores, np.float64)
-    out = []
-    for r in result.regions:
-        v = s[np.asarray(r.point_indices, np.int64)] if len(s) else np.zeros(0)
-        v = v[np.isfinite(v)]
-        out.append(round(float(v.mean()) if len(v) else 0.0, 6))
-    return out
+    """Per region (best first): 1 / (1 + rank), rounded as written (6 decimals)."""
+    return [round(1.0 / (1 + k), 6) for k in range(len(result.regions))]
 
 
 def answer_masks(result: QueryResult, n_cloud: int) -> list[tuple[np.ndarray, float]]:
@@ -134,9 +128,7 @@ def answer_masks(result: QueryResult, n_cloud: int) -> list[tuple[np.ndarray, fl
         idx = np.array([int(np.argmax(s))])
     else:
         idx = np.array([0])
-    v = s[idx] if len(s) == n_cloud else np.zeros(len(idx))
-    v = v[np.isfinite(v)]
-    return [(idx, round(float(v.mean()) if len(v) else 0.0, 6))]
+    return [(idx, 1.0)]
 
 
 def _expand(values: np.ndarray, index: np.ndarray | None, n_scan: int) -> np.ndarray:
