@@ -234,3 +234,38 @@ def test_fusion_gaps_compare_against_the_baseline_with_and_without_the_prior():
     assert "field_alone_vs_fusion_both_smoothed" not in fusion_gaps(scene)
     md = markdown_table({"scenes": [{"scene": "s", "methods": m, "fusion_gaps": gaps}]})
     assert "## Lead over the 2D-to-3D fusion baseline" in md and "| +21.0 |" in md and "| +3.0 |" in md
+
+
+def test_layout_seeds_are_trained_scored_and_summarised_beside_the_dev_table(tmp_path, gt_store):
+    from ovaf_app.eval.benchmark import run_layout_seeds
+
+    scenes = []
+
+    def scene_fn(kind, seed):
+        scenes.append((kind, seed))
+        return gt_store
+
+    rep = run_layout_seeds("oracle", tmp_path, "tiny", (100, 101), False, scene_fn=scene_fn)
+    assert scenes == [("oracle", 100), ("oracle", 101)] and rep["seeds"] == [100, 101]
+    assert (tmp_path / "fields" / "oracle-seed100-tiny-full.ovaf").is_file()
+    full = [r["methods"]["full"]["mIoU"] for r in rep["per_seed"]]
+    fus = [r["methods"]["fusion_no_segment_prior"]["mIoU"] for r in rep["per_seed"]]
+    assert rep["summary"]["full"]["mIoU_mean"] == pytest.approx(np.mean(full))
+    assert rep["summary"]["full"]["mIoU_std"] == pytest.approx(np.std(full))
+    assert rep["summary"]["fusion"]["n"] == 2 and "target_accuracy_mean" in rep["summary"]["full"]
+    assert rep["lead_over_fusion"]["per_seed"] == pytest.approx([a - b for a, b in zip(full, fus)])
+    report = {"scenes": [{"scene": "oracle", "methods": {"full": rep["per_seed"][0]["methods"]["full"]},
+                          "test_seeds": rep}]}
+    md = markdown_table(report)
+    assert "## Test layout seeds (never tuned on)" in md and "| oracle | 100, 101 |" in md
+    assert f"{rep['summary']['full']['mIoU_mean']:.1f} ± {rep['summary']['full']['mIoU_std']:.1f}" in md
+
+
+def test_benchmark_refuses_dev_seeds_as_test_seeds_before_writing(tmp_path, capsys):
+    out = tmp_path / "bench"
+    rc = cli_main(["eval", "--benchmark", "--test-seeds", "0,100", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "dev seeds" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+    rc = cli_main(["eval", "--benchmark", "--test-seeds", "x", "--out", str(out)])
+    assert rc == 2 and "--test-seeds" in capsys.readouterr().err and not out.exists()

@@ -1,7 +1,8 @@
 """`ovaf eval`: score a field against a scene's ground truth, or run the benchmark on the sample scenes.
 
   ovaf eval SCENE --field FIELD [--queries FILE] [--json OUT]   per-query IoU/precision/recall, mIoU etc.
-  ovaf eval --benchmark [--scenes kitchen,lab] [--out DIR] [--seeds N]   Table-1 style comparison, plots, JSON
+  ovaf eval --benchmark [--scenes kitchen,lab] [--out DIR] [--seeds N] [--test-seeds 100,101,102]
+                                                                 Table-1 style comparison, plots, JSON
 """
 from __future__ import annotations
 
@@ -27,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="benchmark with fewer noise levels and the fast preset")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="benchmark: also train the full field with seeds 1..N-1 and report the spread (default 1)")
+    p.add_argument("--test-seeds", metavar="LIST",
+                   help="benchmark: layout seeds reported beside the dev figures, comma-separated, or 'none' "
+                        "(default: scene.synthetic.TEST_SEEDS, never tuned on)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
 
 
@@ -36,12 +40,21 @@ def _benchmark(args: argparse.Namespace) -> int:
 
     check_can_create(Path(args.out) / "benchmark.json")
 
+    from ..scene.synthetic import KINDS
+
     scenes = tuple(s.strip() for s in args.scenes.split(",") if s.strip())
-    bad = [s for s in scenes if s not in ("kitchen", "lab")]
+    bad = [s for s in scenes if s not in KINDS]
     if not scenes or bad:
-        raise OvafError(f"--scenes: unknown sample scene(s) {', '.join(bad) or '(none)'} (known: kitchen, lab)")
+        raise OvafError(f"--scenes: unknown sample scene(s) {', '.join(bad) or '(none)'} (known: {', '.join(KINDS)})")
+    test_seeds = None
+    if args.test_seeds is not None:
+        raw = [t.strip() for t in args.test_seeds.split(",") if t.strip()]
+        try:
+            test_seeds = () if raw == ["none"] else tuple(int(t) for t in raw)
+        except ValueError:
+            raise OvafError(f"--test-seeds: expected comma-separated integers or 'none' (got {args.test_seeds!r})") from None
     report = run_benchmark(args.out, scenes, cache=args.cache, preset=args.preset or ("fast" if args.quick else "default"),
-                           quick=args.quick, seeds=args.seeds)
+                           quick=args.quick, seeds=args.seeds, test_seeds=test_seeds)
     print((Path(args.out) / "benchmark.md").read_text())
     print(f"wrote {Path(args.out) / 'benchmark.json'}, benchmark.md and {len(report['plots'])} plots")
     return 0

@@ -20,6 +20,12 @@ field or baseline is involved (the visual head's object names rescue a few: "the
 the full field and the fusion baseline (with and without the segment prior) against the perception noise
 level.
 
+Protocol (scene/synthetic: DEV_SEEDS, TEST_SEEDS): the tables per method are on dev layout seed 0, the
+sample scene; every family is also generated, labelled, trained and scored on its test layout seeds
+(run_layout_seeds: the full field and the fusion baseline with and without the segment prior), and each
+scene's report gets "test_seeds" with per-seed figures, their mean and spread and the lead over the
+baseline as published. Those seeds are never tuned on; `test_seeds` refuses dev seeds.
+
 Writes benchmark.json, benchmark.md (Table-1 style), and PNG plots into the output folder. Scenes are the
 shared sample scenes (pipeline.ensure_sample_scene) and fields are cached in
 models/benchmark/<scene>-<preset>-<method>[-noise<x>|-seed<k>].ovaf (or CACHE/scenes, CACHE/fields with
@@ -56,6 +62,9 @@ FUSION_GAPS = (
 )
 CURVE_METHODS = ("full", "fusion", "fusion_no_segment_prior")  # the robustness curve's columns
 MAX_SEEDS = 10
+# Methods evaluated on every test layout seed, and the metrics summarised over those seeds.
+TEST_METHODS = ("full", "fusion", "fusion_no_segment_prior")
+TEST_METRICS = ("mIoU", "mPrec", "mRec", "accuracy", "target_accuracy")
 NOISE_LEVELS = (0.0, 0.5, 1.0, 1.5, 2.0)
 QUICK_NOISE_LEVELS = (0.0, 1.0, 2.0)
 METHOD_NAMES = {
@@ -73,8 +82,20 @@ def _log(msg: str, progress: bool) -> None:
         print(f"benchmark: {msg}", flush=True)
 
 
-def ensure_scene(kind: str, cache: Path | None, progress: bool) -> SceneStore:
-    """The sample scene: the shared one (pipeline.ensure_sample_scene) or one generated under cache/scenes."""
+def ensure_scene(kind: str, cache: Path | None, progress: bool, seed: int = 0) -> SceneStore:
+    """The sample scene: the shared one (pipeline.ensure_sample_scene) or one generated under cache/scenes.
+
+    Another layout `seed` is generated once into <kind>-seed<N> beside the sample scenes (or under cache/scenes).
+    """
+    if seed:
+        from ..pipeline import ovaf_home
+        from ..scene.synthetic import generate_scene
+
+        path = (cache / "scenes" if cache is not None else ovaf_home() / "sample_scenes") / f"{kind}-seed{int(seed)}"
+        if not (path / "scene.json").is_file():
+            _log(f"generating {kind} layout seed {seed}", progress)
+            generate_scene(kind, path, seed=int(seed), progress=progress)
+        return SceneStore(path)
     if cache is None:
         from ..pipeline import ensure_sample_scene
 
@@ -221,6 +242,96 @@ def seed_spread(store: SceneStore, labels, queries: list[dict], fields: Path, ki
             "accuracy_mean": float(np.mean(acc)), "accuracy_std": float(np.std(acc))}
 
 
+def _mean_std(values: list[float]) -> dict[str, float]:
+    return {"mean": float(np.mean(values)), "std": float(np.std(values))} if values else {"mean": 0.0, "std": 0.0}
+
+
+def summarise_layout_seeds(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and spread over layout seeds of each method's mIoU / accuracy / grasp-target accuracy.
+
+    rows: [{"seed", "methods": {method: metrics}}] (metrics as eval.metrics.evaluate gives them). Returns
+    {"seeds", "per_seed": rows, "summary": {method: {"mIoU_mean", "mIoU_std", "accuracy_mean", ...}},
+    "lead_over_fusion": {"mean", "std", "per_seed"}} (full minus the fusion baseline as published, per seed).
+    """
+    summary: dict[str, dict[str, float]] = {}
+    methods = list(dict.fromkeys(m for r in rows for m in r["methods"]))
+    for m in methods:
+        got = [r["methods"][m] for r in rows if m in r["methods"]]
+        entry: dict[str, float] = {"n": len(got)}
+        for key in TEST_METRICS:
+            vals = [float(g[key]) for g in got if key in g]
+            if vals:
+                ms = _mean_std(vals)
+                entry[f"{key}_mean"], entry[f"{key}_std"] = ms["mean"], ms["std"]
+        summary[m] = entry
+    lead = [r["methods"]["full"]["mIoU"] - r["methods"]["fusion_no_segment_prior"]["mIoU"] for r in rows
+            if {"full", "fusion_no_segment_prior"} <= set(r["methods"])]
+    return {"seeds": [int(r["seed"]) for r in rows], "per_seed": rows, "summary": summary,
+            "lead_over_fusion": {**_mean_std(lead), "per_seed": lead}}
+
+
+def run_layout_seeds(kind: str, cache: Path | None, preset: str, seeds: tuple[int, ...], progress: bool,
+                     methods: tuple[str, ...] = TEST_METHODS,
+                     scene_fn: Callable[[str, int], SceneStore] | None = None) -> dict[str, Any]:
+    """Generate, label, train and evaluate layout `seeds` of a family (TEST_METHODS), then summarise them.
+
+    scene_fn(kind, seed) -> SceneStore overrides where the scenes come from (default: ensure_scene).
+    Fields are cached as <kind>-seed<N>-<preset>-full.ovaf in the benchmark's field folder.
+    """
+    from ..perception.pipeline import ensure_labels
+    from ..query.engine import QueryEngine
+    from .baselines import fusion_cache
+
+    fields = fields_dir(cache)
+    rows = []
+    for seed in seeds:
+        store = scene_fn(kind, seed) if scene_fn else ensure_scene(kind, cache, progress, seed=seed)
+        queries = store.queries()
+        labels = ensure_labels(store, progress=progress)
+        fused = None
+        row: dict[str, Any] = {"seed": int(seed), "scene": store.name, "queries": len(queries), "methods": {}}
+        for m in methods:
+            base, opts = ENGINE_ABLATIONS.get(m, (m, {}))
+            if base in VARIANTS:
+                fp = ensure_field(store, labels, fields / f"{kind}-seed{seed}-{preset}-{base}.ovaf", base, preset,
+                                  progress)
+                eng = QueryEngine(store, fp, **opts)
+            else:
+                fused = fused if fused is not None else fusion_cache(store, labels)
+                eng = QueryEngine.from_cache(store, fused, **opts)
+            metrics = evaluate_engine(eng, store, queries)[0]
+            row["methods"][m] = {k: metrics[k] for k in ("mIoU", "mPrec", "mRec", "accuracy", "target_accuracy",
+                                                         "n_queries") if k in metrics}
+            _log(f"{kind} seed {seed}/{m}: mIoU {metrics['mIoU']:.1f} acc {metrics['accuracy']:.2f}", progress)
+        rows.append(row)
+    return summarise_layout_seeds(rows)
+
+
+def layout_seed_table(report: dict[str, Any]) -> list[str]:
+    """Markdown lines of the test-seed section (empty when no scene has one)."""
+    rows = [s for s in report["scenes"] if s.get("test_seeds")]
+    if not rows:
+        return []
+    lines = ["## Test layout seeds (never tuned on)", "",
+             "Mean ± std over layouts the method was never tuned on (the table above is dev layout seed 0). "
+             "Lead: full field minus the 2D-to-3D fusion baseline as published, per layout.", "",
+             "| scene | seeds | full mIoU | full Acc. | full Grasp | fusion (as published) mIoU | fusion Acc. | "
+             "lead (mIoU) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+
+    def cell(summ: dict, key: str, fmt: str) -> str:
+        return (f"{summ[key + '_mean']:{fmt}} ± {summ[key + '_std']:{fmt}}" if key + "_mean" in summ else "-")
+
+    for s in rows:
+        t = s["test_seeds"]
+        full, fus = t["summary"].get("full", {}), t["summary"].get("fusion_no_segment_prior", {})
+        lead = t["lead_over_fusion"]
+        lines.append(f"| {s['scene']} | {', '.join(map(str, t['seeds']))} | {cell(full, 'mIoU', '.1f')} | "
+                     f"{cell(full, 'accuracy', '.2f')} | {cell(full, 'target_accuracy', '.2f')} | "
+                     f"{cell(fus, 'mIoU', '.1f')} | {cell(fus, 'accuracy', '.2f')} | "
+                     f"{lead['mean']:+.1f} ± {lead['std']:.1f} |")
+    return lines + [""]
+
+
 def markdown_table(report: dict[str, Any]) -> str:
     scenes = [s["scene"] for s in report["scenes"]]
     head = "| Method | " + " | ".join(f"{s} mIoU | {s} mPrec | {s} mRec | {s} Acc. | {s} Grasp" for s in scenes) + " |"
@@ -249,6 +360,7 @@ def markdown_table(report: dict[str, Any]) -> str:
                          f"{sd['accuracy_mean']:.2f} ± {sd['accuracy_std']:.2f} | "
                          f"{' / '.join(f'{v:.1f}' for v in sd['mIoU'])} | {gap} |")
         lines.append("")
+    lines += layout_seed_table(report)
     gaps = [s for s in report["scenes"] if s.get("fusion_gaps")]
     if gaps:
         lines += ["## Lead over the 2D-to-3D fusion baseline (mIoU points)", "",
@@ -336,17 +448,33 @@ def fusion_gaps(scene: dict[str, Any]) -> dict[str, float]:
 
 def run_benchmark(out: str | Path, scenes: tuple[str, ...] = ("kitchen", "lab"), cache: str | Path | None = None,
                   preset: str = "default", quick: bool = False, progress: bool = True,
-                  run_scene_fn: Callable[..., dict] = run_scene, seeds: int = 1) -> dict[str, Any]:
-    """Run everything, write benchmark.json / benchmark.md / PNGs into `out`; returns the report."""
+                  run_scene_fn: Callable[..., dict] = run_scene, seeds: int = 1,
+                  test_seeds: tuple[int, ...] | None = None,
+                  run_seeds_fn: Callable[..., dict] = run_layout_seeds) -> dict[str, Any]:
+    """Run everything, write benchmark.json / benchmark.md / PNGs into `out`; returns the report.
+
+    test_seeds: layout seeds reported beside the dev figures (default scene.synthetic.TEST_SEEDS; () skips
+    them); each scene's report gets "test_seeds" (run_layout_seeds). Dev seeds are refused here.
+    """
+    from ..scene.synthetic import DEV_SEEDS, TEST_SEEDS
+
     if not 1 <= int(seeds) <= MAX_SEEDS:
         raise OvafError(f"--seeds must be in 1..{MAX_SEEDS} (got {seeds})")
+    test_seeds = tuple(TEST_SEEDS if test_seeds is None else (int(t) for t in test_seeds))
+    tuned = sorted(set(test_seeds) & set(DEV_SEEDS))
+    if tuned:
+        raise OvafError(f"--test-seeds: {', '.join(map(str, tuned))} are dev seeds (tuned on: {DEV_SEEDS})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache) if cache else None
     levels = QUICK_NOISE_LEVELS if quick else NOISE_LEVELS
-    report: dict[str, Any] = {"preset": preset, "quick": quick, "seeds": int(seeds), "scenes": []}
+    report: dict[str, Any] = {"preset": preset, "quick": quick, "seeds": int(seeds), "scenes": [],
+                              "dev_seeds": list(DEV_SEEDS), "test_seeds": list(test_seeds)}
     for kind in scenes:
-        report["scenes"].append(run_scene_fn(kind, cache, preset, levels, progress, seeds=int(seeds)))
+        scene = run_scene_fn(kind, cache, preset, levels, progress, seeds=int(seeds))
+        if test_seeds:
+            scene["test_seeds"] = run_seeds_fn(kind, cache, preset, test_seeds, progress)
+        report["scenes"].append(scene)
     written = plots(report, out)
     for s in report["scenes"]:
         s.pop("_hist", None)

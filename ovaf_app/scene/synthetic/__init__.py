@@ -31,7 +31,15 @@ from .noise import NoiseConfig, drift_poses, noisy_colour, noisy_depth
 from .queries import build_queries
 from .render import Renderer
 
-__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "NoiseConfig", "KINDS", "DEFAULT_FRAMES"]
+__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "NoiseConfig", "KINDS", "DEFAULT_FRAMES",
+           "DEV_SEEDS", "TEST_SEEDS", "TEST_FAMILIES"]
+
+# The evaluation protocol, in one place. Dev seeds are the layouts the method may be tuned on (seed 0 is the
+# bundled sample scene, tuned on since the start); test seeds are reported and never tuned on. A test family
+# has no tuning at all: its dev seeds exist for debugging the generator only.
+DEV_SEEDS = (0, 1, 2, 3)
+TEST_SEEDS = (100, 101, 102)
+TEST_FAMILIES = ("home",)
 
 DEFAULT_FRAMES = 60
 MIN_SAMPLES = 6  # at 640x480: fused voxels supported by fewer depth pixels are outliers (flying pixels, noise)
