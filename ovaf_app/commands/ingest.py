@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("src", nargs="?", help="capture file or folder")
     p.add_argument("--out", required=True, help="scene folder to write")
     p.add_argument("--format", choices=FORMATS, default="auto")
-    p.add_argument("--synthetic", choices=("kitchen", "lab"), help="generate a synthetic sample scene instead")
+    p.add_argument("--synthetic", choices=("kitchen", "lab", "home"), help="generate a synthetic sample scene instead")
     p.add_argument("--seed", type=int, default=0, help="layout seed of the synthetic scene")
     p.add_argument("--voxel", type=float, default=0.01, help="fusion voxel size in metres")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         generate_scene(args.synthetic, out, seed=args.seed, fusion=fusion)
     else:
         if not args.src:
-            raise OvafError("ingest needs SRC (a capture) or --synthetic kitchen|lab")
+            raise OvafError("ingest needs SRC (a capture) or --synthetic kitchen|lab|home")
         from ..scene.readers import ingest_capture
 
         ingest_capture(Path(args.src), out, fmt=args.format, fusion=fusion, stride=args.stride,

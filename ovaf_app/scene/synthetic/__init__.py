@@ -1,4 +1,4 @@
-"""Deterministic procedural sample scenes ("kitchen", "lab") with part-level ground truth.
+"""Deterministic procedural sample scenes ("kitchen", "lab", and the held-out "home") with part-level ground truth.
 
 `generate_scene` builds a seeded room of objects made from named parts (layout.py, inventory.py), renders a
 handheld-like RGB-D sequence with Open3D's RaycastingScene (camera.py, render.py), adds sensor noise
@@ -42,6 +42,7 @@ TEST_SEEDS = (100, 101, 102)
 TEST_FAMILIES = ("home",)
 
 DEFAULT_FRAMES = 60
+FRAMES = {"home": 100}  # kinds whose camera path is longer than DEFAULT_FRAMES covers
 MIN_SAMPLES = 6  # at 640x480: fused voxels supported by fewer depth pixels are outliers (flying pixels, noise)
 GENERATOR_VERSION = 1
 
@@ -65,7 +66,7 @@ def _png(img: np.ndarray) -> bytes:
 def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConfig | None = None,
                    num_frames: int | None = None, width: int = 640, height: int = 480, progress: bool = True,
                    noise: NoiseConfig | None = None) -> Path:
-    """Render, fuse and write the synthetic scene `kind` (kitchen|lab) with layout `seed` to `out`."""
+    """Render, fuse and write the synthetic scene `kind` (kitchen|lab|home) with layout `seed` to `out`."""
     from tqdm import tqdm
 
     from ..store import write_scene
@@ -75,7 +76,8 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
         height = width * 3 // 4
     if kind not in KINDS:
         raise OvafError(f"unknown synthetic scene {kind!r} (choose from {', '.join(KINDS)})")
-    n = _env_default("OVAF_SYNTHETIC_FRAMES", DEFAULT_FRAMES) if num_frames is None else int(num_frames)
+    n = (_env_default("OVAF_SYNTHETIC_FRAMES", FRAMES.get(kind, DEFAULT_FRAMES)) if num_frames is None
+         else int(num_frames))
     if n < 1 or width < 16 or height < 12:
         raise OvafError(f"synthetic scene needs >= 1 frame and >= 16x12 pixels (got {n} frames, {width}x{height})")
     fusion = fusion or FusionConfig()

@@ -5,6 +5,7 @@ from typing import Any
 
 import numpy as np
 
+from .home_inventory import HOME_PART_INFO
 from .inventory import PART_INFO
 from .layout import Layout
 
@@ -34,7 +35,7 @@ def part_table(layout: Layout) -> tuple[list[dict[str, Any]], dict[tuple[int, in
                 continue
             key = (piece.part, piece.slot)
             if key not in ids:
-                affordance, desc = PART_INFO[(obj.name, piece.part)]
+                affordance, desc = PART_INFO.get((obj.name, piece.part)) or HOME_PART_INFO[(obj.name, piece.part)]
                 ids[key] = len(parts)
                 parts.append({"id": len(parts), "object": obj.name, "instance": inst, "part": piece.part,
                               "affordance": affordance,

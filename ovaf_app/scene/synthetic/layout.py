@@ -1,4 +1,4 @@
-"""Seeded room layouts ("kitchen", "lab"): where every object stands, and where the camera should look.
+"""Seeded room layouts ("kitchen", "lab"; "home" lives in home.py): where every object stands, and where the camera should look.
 
 World: metres, z up, the room spans [0, W] x [0, D] x [0, H]. The seed picks the order of the kitchen
 counter modules, the side the door is on, positions of the small objects, several colours and the camera
@@ -14,7 +14,7 @@ from . import inventory as inv
 from .inventory import Material, Piece, SceneObject, mat
 from .parts import box_between, merge
 
-KINDS = ("kitchen", "lab")
+KINDS = ("kitchen", "lab", "home")
 
 
 @dataclass
@@ -290,4 +290,8 @@ def build_layout(kind: str, seed: int = 0) -> Layout:
         return kitchen(seed)
     if kind == "lab":
         return lab(seed)
+    if kind == "home":
+        from .home import home
+
+        return home(seed)
     raise ValueError(f"unknown synthetic scene kind {kind!r} (choose from {', '.join(KINDS)})")

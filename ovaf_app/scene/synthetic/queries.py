@@ -1,4 +1,4 @@
-"""The instruction lists of the sample scenes and their target parts.
+"""The instruction lists of the sample scenes (kitchen, lab, home) and their target parts.
 
 A target is the exact part to act on, so an instruction about an object names the part a hand or gripper
 uses. Choices, documented here because evaluation depends on them:
@@ -107,7 +107,50 @@ LAB: list[tuple[str, str, list[Selector]]] = [
     ("give me the {colour} marker", "attribute", [("marker", "body", None)]),
 ]
 
-QUERIES = {"kitchen": KITCHEN, "lab": LAB}
+# The held-out home family: written from what people say at home, not from the knowledge descriptions.
+HOME: list[tuple[str, str, list[Selector]]] = [
+    ("sit on the sofa", "plain", [("sofa", "seat", None)]),
+    ("lean back on the couch", "paraphrase", [("sofa", "backrest", None)]),
+    ("rest my arm", "need", [("sofa", "armrest", None)]),
+    ("the {colour} sofa", "attribute", [("sofa", "seat", None), ("sofa", "backrest", None), ("sofa", "armrest", None)]),
+    ("watch the news", "need", [("television", "screen", None)]),
+    ("the TV", "paraphrase", [("television", "screen", None)]),
+    ("change the channel", "need", [("remote_control", "buttons", None)]),
+    ("hand me the remote", "plain", [("remote_control", "body", None)]),
+    ("put my cup on the coffee table", "need", [("coffee_table", "top", None)]),
+    ("turn on the bedside lamp", "plain", [("lamp", "switch", None)]),
+    ("the lampshade", "plain", [("lamp", "shade", None)]),
+    ("go to sleep", "need", [("bed", "mattress", None)]),
+    ("lie down on the bed", "plain", [("bed", "mattress", None)]),
+    ("the pillows", "plain", [("bed", "pillow", None)]),
+    ("put my glasses on the bedside table", "need", [("nightstand", "top", None)]),
+    ("open the nightstand drawer", "plain", [("nightstand", "knob", None)]),
+    ("get a shirt from the closet", "need", [("wardrobe", "handle", None)]),
+    ("the wardrobe doors", "plain", [("wardrobe", "door", None)]),
+    ("let some fresh air in", "need", [("window", "handle", None)]),
+    ("open the window", "plain", [("window", "handle", None)]),
+    ("look outside", "need", [("window", "pane", None)]),
+    ("it is cold in here, turn up the heating", "need", [("radiator", "valve", None)]),
+    ("flush the toilet", "plain", [("toilet", "flush_button", None)]),
+    ("sit on the toilet", "plain", [("toilet", "seat", None)]),
+    ("close the toilet lid", "plain", [("toilet", "lid", None)]),
+    ("wash my hands", "need", [("washbasin", "basin", None)]),
+    ("turn on the tap in the bathroom", "plain", [("washbasin", "faucet_handle", None)]),
+    ("take a shower", "need", [("shower", "handle", None)]),
+    ("the shower head", "plain", [("shower", "head", None)]),
+    ("dry my hands", "need", [("towel", "body", None)]),
+    ("the {colour} towel", "attribute", [("towel", "body", None)]),
+    ("hang the towel back up", "need", [("towel_rail", "bar", None)]),
+    ("charge my phone", "need", [("socket", "socket", None)]),
+    ("plug in the vacuum cleaner", "need", [("socket", "socket", None)]),
+    ("turn on the light", "plain", [("light_switch", "button", None)]),
+    ("it is too dark in here", "need", [("light_switch", "button", None)]),
+    ("open the door", "plain", [("door", "handle", None)]),
+    ("leave the room", "need", [("door", "handle", None)]),
+    ("push the door shut", "plain", [("door", "panel", None)]),
+]
+
+QUERIES = {"kitchen": KITCHEN, "lab": LAB, "home": HOME}
 
 
 def build_queries(kind: str, parts: list[dict[str, Any]], objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
