@@ -301,13 +301,17 @@ def test_user_knowledge_and_vocabulary(tiny, tmp_path):
     user = tmp_path / "k.json"
     user.write_text(json.dumps({"objects": {"espresso_grinder": {
         "parts": {"hopper lid": {"affordance": "open", "description": "open the hopper lid to add beans"}}}}}))
-    lab = models.ModelLabeler(_config(tiny, vocabulary=["espresso grinder", "teapot"], knowledge=str(user)))
-    assert lab.vocabulary == ["espresso_grinder", "teapot"]
+    lab = models.ModelLabeler(_config(tiny, vocabulary=["espresso grinder", "plastic food container", "theremin",
+                                                                "television"],
+                                      knowledge=str(user)))
+    # A synonym names its entry ("television" -> "tv").
+    assert lab.vocabulary == ["espresso_grinder", "plastic_food_container", "theremin", "tv"]
     (spec,) = lab.parts["espresso_grinder"]
     assert (spec.part, spec.affordance, spec.description) == ("hopper lid", "open", "open the hopper lid to add beans")
     assert spec.prompt == "hopper lid of the espresso grinder"
-    (unknown,) = lab.parts["teapot"]  # not in any knowledge: one whole-object part
-    assert unknown.prompt == "the teapot"
+    assert {s.part for s in lab.parts["plastic_food_container"]} == {"body", "lid"}  # the ontology's category rules
+    (unknown,) = lab.parts["theremin"]  # not in any knowledge: one whole-object part
+    assert unknown.prompt == "the theremin"
 
 
 def test_missing_model_is_one_line_error(tiny, tmp_path):

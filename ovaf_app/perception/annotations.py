@@ -117,7 +117,8 @@ class AnnotationLabeler:
         self.gt_source = str(cfg.get("gt_source", "auto"))
         if self.gt_source not in GT_SOURCES:
             raise OvafError(f"gt_source must be one of {GT_SOURCES} (got {self.gt_source!r})")
-        self.knowledge = knowledge or Knowledge.load(cfg.get("knowledge"))
+        # Parts the knowledge lacks are described by what the annotation says of them.
+        self.knowledge = (knowledge or Knowledge.load(cfg.get("knowledge"))).with_annotations(store.gt_parts())
         self.text = text_encoder or TextEncoder.load(cfg.get("text_encoder"))
         self.clip_name = cfg.get("clip") or None
         self._clip = None

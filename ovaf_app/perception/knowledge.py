@@ -1,9 +1,13 @@
 """Affordance knowledge as data: object -> parts -> (affordance, description), plus SceneFun3D labels.
 
-The bundled `ovaf_app/data/affordances.json` is merged with an optional user file of the same shape
-(`Knowledge.load(path)`, or the perception config key "knowledge"): user objects and parts override or
-extend the bundled ones. Descriptions are full sentences that say what a part is for, because query
-instructions ("take out some food from the refrigerator") are matched to them with Sentence-BERT.
+Three layers, later ones winning: the ontology's category rules over its indoor object categories
+(`ovaf_app/data/ontology.json`, perception/ontology.py), the hand-written entries of
+`ovaf_app/data/affordances.json` that refine it, and an optional user file of the same shape
+(`Knowledge.load(path)`, or the perception config key "knowledge"): user objects and parts override or extend
+the bundled ones. Names resolve through synonyms ("television" -> the "tv" entry). An object or part in none
+of them gets the description its annotation carries (`with_annotations`), else one made from its names.
+Descriptions are full sentences that say what a part is for, because query instructions ("take out some
+food from the refrigerator") are matched to them with Sentence-BERT.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..io_utils import read_json
+from . import ontology
 
 BUNDLED = Path(__file__).resolve().parent.parent / "data" / "affordances.json"
 SCENEFUN3D_LABELS = ("rotate", "key_press", "tip_push", "hook_pull", "pinch_pull", "hook_turn", "foot_push",
@@ -41,16 +46,26 @@ class PartInfo:
 class Knowledge:
     """Validated, merged affordance knowledge. Build with `Knowledge.load(path=None)`."""
 
-    def __init__(self, data: dict[str, Any], source: str = "affordances.json"):
+    def __init__(self, data: dict[str, Any], source: str = "affordances.json",
+                 annotated: dict[tuple[str, str], tuple[str, str]] | None = None):
         self.data = data
         self.source = source
+        self.annotated = dict(annotated or {})  # (object, part) -> (affordance, description) from annotations
         self.validate()
+        self._index: dict[str, str] = {}
+        for key in self.data["objects"]:
+            self._index.setdefault(ontology.norm(key), key)
+        for key, spec in self.data["objects"].items():
+            for syn in spec.get("synonyms", []):
+                self._index.setdefault(ontology.norm(syn), key)
 
     # --- loading ------------------------------------------------------------------------------
     @staticmethod
     def load(path: str | Path | None = None) -> "Knowledge":
         """The bundled knowledge, merged with the user file at `path` (same JSON shape) when given."""
         data = read_json(BUNDLED)
+        if isinstance(data, dict) and isinstance(data.get("objects"), dict):
+            data["objects"] = ontology.combine(data["objects"], ontology.expand(ontology.load()))
         source = str(BUNDLED)
         if path:
             user = read_json(path)
@@ -66,7 +81,20 @@ class Knowledge:
     @property
     def digest(self) -> str:
         """Content hash: part of every label cache key."""
-        return hashlib.sha256(json.dumps(self.data, sort_keys=True).encode()).hexdigest()[:16]
+        ann = sorted([list(k) + list(v) for k, v in self.annotated.items()])
+        return hashlib.sha256(json.dumps([self.data, ann], sort_keys=True).encode()).hexdigest()[:16]
+
+    def with_annotations(self, parts) -> "Knowledge":
+        """This knowledge plus the affordance/description an annotation gives its own parts (labels.json
+        "parts" records), used only for objects and parts the knowledge does not know."""
+        return Knowledge(self.data, self.source, {**ontology.annotation_fallback(parts), **self.annotated})
+
+    def resolve(self, name: str) -> str:
+        """The object key `name` stands for (itself, its normalised form, or the entry listing it as a
+        synonym); unknown names come back unchanged."""
+        if name in self.data["objects"]:
+            return name
+        return self._index.get(ontology.norm(name), name)
 
     def validate(self) -> None:
         d = self.data
@@ -104,10 +132,10 @@ class Knowledge:
         return list(self.data["objects"])
 
     def has(self, obj: str) -> bool:
-        return obj in self.data["objects"]
+        return self.resolve(obj) in self.data["objects"]
 
     def parts(self, obj: str) -> list[str]:
-        spec = self.data["objects"].get(obj)
+        spec = self.data["objects"].get(self.resolve(obj))
         return list(spec["parts"]) if spec else []
 
     def affordances(self, obj: str) -> dict[str, list[str]]:
@@ -119,21 +147,21 @@ class Knowledge:
 
     def phrase(self, obj: str) -> str:
         """Noun phrase used for the visual-embedding substitute and detector prompts: "a refrigerator"."""
-        spec = self.data["objects"].get(obj, {})
+        spec = self.data["objects"].get(self.resolve(obj), {})
         return spec.get("phrase") or f"a {display_name(obj)}"
 
     def synonyms(self, obj: str) -> list[str]:
-        return list(self.data["objects"].get(obj, {}).get("synonyms", []))
+        return list(self.data["objects"].get(self.resolve(obj), {}).get("synonyms", []))
 
     def attributes(self, obj: str) -> list[str]:
-        return list(self.data["objects"].get(obj, {}).get("attributes", []))
+        return list(self.data["objects"].get(self.resolve(obj), {}).get("attributes", []))
 
     def confusable(self, obj: str) -> list[str]:
         """Object names a detector plausibly outputs instead of `obj` (for simulated wrong labels)."""
-        return list(self.data["objects"].get(obj, {}).get("confusable", []))
+        return list(self.data["objects"].get(self.resolve(obj), {}).get("confusable", []))
 
     def size(self, obj: str) -> str:
-        return str(self.data["objects"].get(obj, {}).get("size", "medium"))
+        return str(self.data["objects"].get(self.resolve(obj), {}).get("size", "medium"))
 
     def scenefun3d_label(self, affordance: str) -> str:
         """SceneFun3D label of an affordance, or "exclude" when it has none (hold, sit, cut ...)."""
@@ -141,9 +169,16 @@ class Knowledge:
         return (spec or {}).get("scenefun3d") or "exclude"
 
     def part_info(self, obj: str, part: str) -> PartInfo:
-        """Everything about (object, part); unknown objects/parts fall back to templates."""
-        ospec = self.data["objects"].get(obj, {})
+        """Everything about (object, part); unknown objects/parts fall back to what their annotation says
+        (`with_annotations`), then to templates."""
+        ospec = self.data["objects"].get(self.resolve(obj), {})
         pspec = ospec.get("parts", {}).get(part, {})
+        if not pspec:
+            ann = (self.annotated.get((ontology.norm(obj), ontology.norm(part)))
+                   or self.annotated.get(("", ontology.norm(part))))
+            if ann:
+                pspec = {"affordance": ann[0] if ann[0] in self.data["affordances"] else DEFAULT_AFFORDANCE,
+                         "description": ann[1]}
         aff = pspec.get("affordance", DEFAULT_AFFORDANCE)
         template = self.data["affordances"].get(aff, {}).get("template", "use the {object} {part}")
         action = template.format(object=display_name(obj), part=display_name(part))

@@ -29,7 +29,8 @@ Config keys (all optional; models by hub name or local `save_pretrained` folder)
   superres_min_size  crops whose shorter side is below this are upscaled (default 128)
   device          "auto" | "cpu" | "cuda[:N]"    (default "auto"; does not change output, not hashed)
   dtype           "float32" | "float16" | "bfloat16" (default "float32")
-  vocabulary      list of object names (default: the objects of the knowledge file)
+  vocabulary      list of object names (default: every object of the knowledge, i.e. the ontology's
+                  indoor categories refined by the knowledge file)
   knowledge       path of a user knowledge JSON merged over ovaf_app/data/affordances.json
   synonyms        also query the knowledge file's synonyms of each object (default true)
   detector_prompt "a photo of a {object}";  part_prompt "{part} of the {object}";  object_prompt "a {object}"
@@ -182,19 +183,25 @@ class _Knowledge:
         self.templates = templates
         self.part_prompt = part_prompt
         self._describe = None
+        self._resolve = None
         try:  # the shared knowledge module, when present, is the authority on descriptions
             from .knowledge import Knowledge
         except ImportError:
             Knowledge = None  # type: ignore[assignment]
         if Knowledge is not None and hasattr(Knowledge, "load"):
-            self._describe = getattr(Knowledge.load(user_path), "describe", None)  # bad user files raise here
+            full = Knowledge.load(user_path)  # bad user files raise here
+            self._describe = getattr(full, "describe", None)
+            # The default vocabulary is the ontology's (its categories refined by the hand-written file).
+            self.objects = dict(full.data.get("objects") or self.objects)
+            self._resolve = full.resolve
 
     def key(self, name: str) -> str:
         """The knowledge key of a vocabulary word ("light switch" -> "light_switch" when that is known)."""
         for k in (name, name.replace(" ", "_"), name.lower(), name.lower().replace(" ", "_")):
             if k in self.objects:
                 return k
-        return name
+        resolved = self._resolve(name) if self._resolve is not None else name  # a synonym ("television")
+        return resolved if resolved in self.objects else name
 
     def synonyms(self, obj: str) -> list[str]:
         syn = self.objects.get(obj, {}).get("synonyms") if isinstance(self.objects.get(obj), dict) else None
