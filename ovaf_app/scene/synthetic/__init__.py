@@ -1,4 +1,4 @@
-"""Deterministic procedural sample scenes ("kitchen", "lab") with part-level ground truth.
+"""Deterministic procedural sample scenes ("kitchen", "lab", and the held-out "home") with part-level ground truth.
 
 `generate_scene` builds a seeded room of objects made from named parts (layout.py, inventory.py), renders a
 handheld-like RGB-D sequence with Open3D's RaycastingScene (camera.py, render.py), adds sensor noise
@@ -31,9 +31,18 @@ from .noise import NoiseConfig, drift_poses, noisy_colour, noisy_depth
 from .queries import build_queries
 from .render import Renderer
 
-__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "NoiseConfig", "KINDS", "DEFAULT_FRAMES"]
+__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "NoiseConfig", "KINDS", "DEFAULT_FRAMES",
+           "DEV_SEEDS", "TEST_SEEDS", "TEST_FAMILIES"]
+
+# The evaluation protocol, in one place. Dev seeds are the layouts the method may be tuned on (seed 0 is the
+# bundled sample scene, tuned on since the start); test seeds are reported and never tuned on. A test family
+# has no tuning at all: its dev seeds exist for debugging the generator only.
+DEV_SEEDS = (0, 1, 2, 3)
+TEST_SEEDS = (100, 101, 102)
+TEST_FAMILIES = ("home",)
 
 DEFAULT_FRAMES = 60
+FRAMES = {"home": 100}  # kinds whose camera path is longer than DEFAULT_FRAMES covers
 MIN_SAMPLES = 6  # at 640x480: fused voxels supported by fewer depth pixels are outliers (flying pixels, noise)
 GENERATOR_VERSION = 1
 
@@ -57,7 +66,7 @@ def _png(img: np.ndarray) -> bytes:
 def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConfig | None = None,
                    num_frames: int | None = None, width: int = 640, height: int = 480, progress: bool = True,
                    noise: NoiseConfig | None = None, overwrite: bool = True) -> Path:
-    """Render, fuse and write the synthetic scene `kind` (kitchen|lab) with layout `seed` to `out`."""
+    """Render, fuse and write the synthetic scene `kind` (kitchen|lab|home) with layout `seed` to `out`."""
     from tqdm import tqdm
 
     from ..store import write_scene
@@ -67,7 +76,8 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
         height = width * 3 // 4
     if kind not in KINDS:
         raise OvafError(f"unknown synthetic scene {kind!r} (choose from {', '.join(KINDS)})")
-    n = _env_default("OVAF_SYNTHETIC_FRAMES", DEFAULT_FRAMES) if num_frames is None else int(num_frames)
+    n = (_env_default("OVAF_SYNTHETIC_FRAMES", FRAMES.get(kind, DEFAULT_FRAMES)) if num_frames is None
+         else int(num_frames))
     if n < 1 or width < 16 or height < 12:
         raise OvafError(f"synthetic scene needs >= 1 frame and >= 16x12 pixels (got {n} frames, {width}x{height})")
     fusion = fusion or FusionConfig()
