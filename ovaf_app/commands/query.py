@@ -30,13 +30,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", metavar="OUT", help="write SceneFun3D-style mask text (selected point indices, one per line; per query as --ply)")
     p.add_argument("--graspnet", metavar="OUT", help="write GraspNet 17-column grasp array (.npy)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets to a Rerun file")
+    p.add_argument("--ros2-bag", metavar="DIR", help="write a rosbag2 folder (MCAP): per query /ovaf/query, "
+                        "/ovaf/grasp_targets (PoseArray, best first), /ovaf/region (PointCloud2 x y z score)")
+    p.add_argument("--frame-id", default="world", help="header.frame_id of the ROS 2 messages (default: world, the "
+                        "scene's cloud frame)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
 def _outputs(args: argparse.Namespace, texts: list[str]) -> list[Path]:
     from ..query.export import per_query_path, region_only_path
 
-    paths = [Path(x) for x in (args.json, args.targets, args.graspnet, args.rerun) if x]
+    paths = [Path(x) for x in (args.json, args.targets, args.graspnet, args.rerun, args.ros2_bag) if x]
     for i, t in enumerate(texts):
         if args.ply:
             ply = per_query_path(args.ply, i, t, len(texts))
@@ -58,7 +62,13 @@ def run(args: argparse.Namespace) -> int:
     if len({p.resolve() for p in outs}) != len(outs):
         raise OvafError("two outputs would write the same file; give distinct paths")
     for p in outs:
-        check_writable(p, args.force)
+        if args.ros2_bag and p == Path(args.ros2_bag):
+            from ..query.ros2 import check_bag_path, check_frame_id
+
+            check_frame_id(args.frame_id)
+            check_bag_path(p, args.force)
+        else:
+            check_writable(p, args.force)
     store = SceneStore(args.scene)
 
     from ..query import export
@@ -103,11 +113,24 @@ def run(args: argparse.Namespace) -> int:
             from ..query.rerun_log import log_results
 
             log_results(stage(args.rerun), store, results, force=True)
+        if args.ros2_bag:
+            from ..query.ros2 import write_ros2_bag
+
+            write_ros2_bag(stage(args.ros2_bag), store, results, frame_id=args.frame_id, force=True)
         for final, tmp in staged.items():
-            os.replace(tmp, final)
+            if tmp.is_dir():
+                from ..query.ros2 import move_into_place
+
+                move_into_place(tmp, final)
+            else:
+                os.replace(tmp, final)
     finally:
         for tmp in staged.values():
-            if tmp.exists():
+            if tmp.is_dir():
+                import shutil
+
+                shutil.rmtree(tmp, ignore_errors=True)
+            elif tmp.exists():
                 tmp.unlink()
     sys.stdout.flush()
     return 0
