@@ -105,3 +105,57 @@ def test_ros2_bag_refuses_to_replace_a_folder_that_is_not_a_bag(tmp_path, oracle
     assert (folder / "keep.txt").read_text() == "mine" and not (tmp_path / "targets.json").exists()
     rc = cli_main(_query(store, field, tmp_path, "--ros2-bag", str(tmp_path / "b"), "--frame-id", " "))
     assert rc == 2 and "--frame-id" in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+# --- glTF -----------------------------------------------------------------------------------------
+def test_glb_holds_the_rendered_cloud_the_region_and_a_gripper_per_target(tmp_path, oracle):
+    import trimesh
+
+    from ovaf_app.query import gltf
+    from ovaf_app.query.engine import QueryEngine
+    from ovaf_app.render.colors import point_colors
+    from ovaf_app.render.gripper import FINGER_DEPTH, FINGER_THICKNESS
+    from ovaf_app.render.views import scene_up
+
+    store, field = oracle
+    argv = _query(store, field, tmp_path, "--glb", str(tmp_path / "a.glb"), "--threshold", "0.3")
+    assert cli_main(argv) == 0
+    doc = json.loads((tmp_path / "targets.json").read_text())
+    results = QueryEngine(store, field).run(TEXTS, threshold=0.3)
+    cloud = store.cloud()
+    root = gltf.up_to_y(scene_up(store))
+    np.testing.assert_allclose(root[:3, :3] @ scene_up(store), [0, 1, 0], atol=1e-9)
+    for i, text in enumerate(TEXTS):
+        path = export.per_query_path(tmp_path / "a.glb", i, text, len(TEXTS))
+        sc = trimesh.load(path)
+        assert isinstance(sc, trimesh.Scene)
+        targets = doc["queries"][i]["targets"]
+        names = {gltf.NODE_SCENE, gltf.NODE_REGION} | {gltf.gripper_node(t["cluster"]) for t in targets}
+        assert set(sc.graph.nodes_geometry) == names and len(targets) >= 2
+        sel = np.asarray(results[i].selected)
+        region, rest = sc.geometry[gltf.NODE_REGION], sc.geometry[gltf.NODE_SCENE]
+        assert len(region.vertices) == len(sel) and len(rest.vertices) + len(sel) == len(cloud)
+        np.testing.assert_array_equal(region.vertices, cloud.xyz[sel].astype(np.float32))
+        colors = point_colors(cloud.rgb, results[i], "highlight")
+        np.testing.assert_array_equal(region.colors, gltf.linear_u8(colors[sel]))
+        rest_idx = np.setdiff1d(np.arange(len(cloud)), sel)
+        np.testing.assert_array_equal(rest.colors, gltf.linear_u8(colors[rest_idx]))
+        # The stored linear colours display (sRGB-encoded) as the render's colours, to quantisation.
+        shown = np.where(rest.colors[:, :3] / 255 <= 0.0031308, rest.colors[:, :3] / 255 * 12.92,
+                         1.055 * (rest.colors[:, :3] / 255) ** (1 / 2.4) - 0.055) * 255
+        mid = colors[rest_idx] > 60
+        assert np.abs(shown - colors[rest_idx])[mid].max() <= 4
+        for t in targets:
+            node = gltf.gripper_node(t["cluster"])
+            world_from_node, geom = sc.graph.get(node)
+            np.testing.assert_allclose(np.linalg.inv(root) @ world_from_node, t["pose"], atol=1e-6)
+            mesh = sc.geometry[geom]
+            assert mesh.volume > 0 and len(mesh.faces) == 48   # four boxes, wound outward
+            # Only the fingers reach past the contact (+z); their inner faces stand the target's width apart
+            # along the closing (x) axis.
+            tips = mesh.vertices[mesh.vertices[:, 2] > 0]
+            assert len(tips) == 8 and tips[:, 2].max() == pytest.approx(FINGER_DEPTH, abs=1e-6)
+            assert np.abs(tips[:, 0]).min() == pytest.approx(t["width"] / 2, abs=1e-6)
+            assert mesh.vertices[:, 0].max() == pytest.approx(t["width"] / 2 + FINGER_THICKNESS, abs=1e-6)
+    rc = cli_main(_query(store, field, tmp_path, "--glb", str(tmp_path / "a.gltf"), "--force"))
+    assert rc == 2

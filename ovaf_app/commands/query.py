@@ -1,6 +1,6 @@
 """`ovaf query`: answer instructions on a scene with its trained field: regions, grasp targets, exports.
 
-Output naming with several --text: each per-query file (PLY, mask) becomes OUT-NN-<slug>.ext (NN = 1-based
+Output naming with several --text: each per-query file (PLY, mask, glTF) becomes OUT-NN-<slug>.ext (NN = 1-based
 query number, slug = the query in lower-case words); with one --text it is OUT itself. Every --ply OUT also
 writes OUT.region.ply (the selected points alone). JSON/target/GraspNet files hold all queries.
 All output paths are checked before anything is computed or written; existing files need --force.
@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", metavar="OUT", help="write SceneFun3D-style mask text (selected point indices, one per line; per query as --ply)")
     p.add_argument("--graspnet", metavar="OUT", help="write GraspNet 17-column grasp array (.npy)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets to a Rerun file")
+    p.add_argument("--glb", metavar="OUT.glb", help="write a glTF scene: the cloud as rendered, the selected region "
+                        "and a gripper at each target (per query as --ply)")
     p.add_argument("--ros2-bag", metavar="DIR", help="write a rosbag2 folder (MCAP): per query /ovaf/query, "
                         "/ovaf/grasp_targets (PoseArray, best first), /ovaf/region (PointCloud2 x y z score)")
     p.add_argument("--frame-id", default="world", help="header.frame_id of the ROS 2 messages (default: world, the "
@@ -47,6 +49,8 @@ def _outputs(args: argparse.Namespace, texts: list[str]) -> list[Path]:
             paths += [ply, region_only_path(ply)]
         if args.mask:
             paths.append(per_query_path(args.mask, i, t, len(texts)))
+        if args.glb:
+            paths.append(per_query_path(args.glb, i, t, len(texts)))
     return paths
 
 
@@ -58,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     texts = validate_texts(args.text)
     if args.top_k is not None and args.top_k < 1:
         raise OvafError(f"--top-k must be >= 1, got {args.top_k}")
+    if args.glb and Path(args.glb).suffix.lower() != ".glb":
+        raise OvafError(f"{args.glb}: --glb must be a .glb file")
     outs = _outputs(args, texts)
     if len({p.resolve() for p in outs}) != len(outs):
         raise OvafError("two outputs would write the same file; give distinct paths")
@@ -109,6 +115,10 @@ def run(args: argparse.Namespace) -> int:
             if args.mask:
                 export.write_scenefun3d_mask(stage(export.per_query_path(args.mask, i, res.query, len(results))), res,
                                              force=True)
+            if args.glb:
+                from ..query.gltf import write_glb
+
+                write_glb(stage(export.per_query_path(args.glb, i, res.query, len(results))), store, res, force=True)
         if args.rerun:
             from ..query.rerun_log import log_results
 
