@@ -159,3 +159,116 @@ def test_glb_holds_the_rendered_cloud_the_region_and_a_gripper_per_target(tmp_pa
             assert mesh.vertices[:, 0].max() == pytest.approx(t["width"] / 2 + FINGER_THICKNESS, abs=1e-6)
     rc = cli_main(_query(store, field, tmp_path, "--glb", str(tmp_path / "a.gltf"), "--force"))
     assert rc == 2
+
+
+# --- Rerun ----------------------------------------------------------------------------------------
+def _rrd(path: Path, blueprint: bool = False) -> dict[str, dict[str, list]]:
+    """Entity path -> column -> values of a recording (or its blueprint), decoded by rerun's own RrdReader."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    store = reader.blueprints()[0] if blueprint else None
+    out: dict[str, dict[str, list]] = {}
+    for chunk in reader.stream(store=store):
+        rb = chunk.to_record_batch()
+        cols = out.setdefault(str(chunk.entity_path), {})
+        for name in rb.schema.names:
+            cols.setdefault(name, []).extend(rb.column(name).to_pylist())
+    return out
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_listening(port: int, proc, timeout: float = 30.0) -> None:
+    import socket
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert proc.poll() is None, "rerun server exited"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise AssertionError("rerun server did not start listening")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server, stopped, leaves no footer
+def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, oracle):
+    pytest.importorskip("rerun")
+    import signal
+    import subprocess
+    import sys
+
+    from ovaf_app import rerun_tree as tree
+
+    store, field = oracle
+    port = _free_port()
+    received = tmp_path / "viewer.rrd"
+    # Rerun's own server, saving what an SDK streams to it (a headless stand-in for the viewer).
+    server = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(received)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_listening(port, server)
+        rrd = tmp_path / "q.rrd"
+        argv = _query(store, field, tmp_path, "--threshold", "0.3", "--rerun", str(rrd),
+                      "--rerun-connect", f"127.0.0.1:{port}")
+        assert cli_main(argv) == 0
+    finally:
+        server.send_signal(signal.SIGINT)   # as Ctrl-C: the server finishes its file and exits
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(timeout=30)
+    doc = json.loads((tmp_path / "targets.json").read_text())
+    n = len(store.cloud())
+    for path in (rrd, received):
+        got = _rrd(path)
+        assert len(got[f"/{tree.CLOUD}"]["Points3D:positions"][0]) == n
+        for i, text in enumerate(TEXTS):
+            slug = tree.query_slug(text, i)
+            scores = got[f"/{tree.query_entity(slug, tree.SCORES)}"]
+            assert len(scores["Points3D:colors"][0]) == n and len(scores["score"][0]) == n
+            hist = got[f"/{tree.panel_entity(slug, tree.HISTOGRAM)}"]["BarChart:values"][0][0]["buffer"]
+            assert sum(hist) == n   # every (finite) score in one bin
+            legend = got[f"/{tree.panel_entity(slug, tree.LEGEND)}"]["TextDocument:text"][0][0]
+            assert text in legend and "threshold: 0.3000" in legend
+            targets = doc["queries"][i]["targets"]
+            assert len(got[f"/{tree.query_entity(slug, tree.TARGETS)}"]["Arrows3D:vectors"][0]) == len(targets)
+            for t in targets:
+                g = got[f"/{tree.query_entity(slug, tree.GRIPPERS)}/{t['cluster']}"]
+                np.testing.assert_allclose(g["Transform3D:translation"][0][0], t["position"], atol=1e-6)
+                np.testing.assert_allclose(np.array(g["Transform3D:mat3x3"][0][0]).reshape(3, 3, order="F"),
+                                           np.array(t["pose"])[:3, :3], atol=1e-6)
+                assert len(g["Mesh3D:vertex_positions"][0]) == 32   # four boxes
+                pts = got[f"/{tree.query_entity(slug, tree.REGIONS)}/{t['cluster']}/points"]["Points3D:class_ids"][0]
+                assert set(pts) == {t["cluster"] + 1}
+        # Only the one tree: nothing outside world/ and queries/ (and rerun's own properties).
+        assert {e.split("/")[1] for e in got} <= {"world", "queries", "__properties"}
+    assert set(_rrd(rrd)) == set(_rrd(received))
+    # The default blueprint: the scene in 3D, and per query a 3D view of its answer, its histogram and legend.
+    views = [(v["ViewBlueprint:class_identifier"][0][0], v["ViewBlueprint:space_origin"][0][0],
+              v["ViewBlueprint:display_name"][0][0]) for v in _rrd(rrd, blueprint=True).values()
+             if "ViewBlueprint:class_identifier" in v]
+    assert ("3D", "world", "scene") in views
+    for i, text in enumerate(TEXTS):
+        slug = tree.query_slug(text, i)
+        assert ("BarChart", tree.panel_entity(slug, tree.HISTOGRAM), "score histogram") in views
+        assert ("TextDocument", tree.panel_entity(slug, tree.LEGEND), "regions") in views
+        assert ("3D", "world", f"{i + 1}: {text}") in views
+    assert len(views) == 1 + 3 * len(TEXTS)
+
+
+def test_rerun_connect_bad_address_is_one_line_exit_2(tmp_path, oracle, capsys):
+    store, field = oracle
+    rc = cli_main(_query(store, field, tmp_path, "--rerun-connect", "not an address"))
+    err = capsys.readouterr().err
+    assert rc == 2 and "--rerun-connect" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "targets.json").exists()

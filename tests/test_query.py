@@ -378,11 +378,13 @@ def test_cli_query_writes_exact_json_schema_and_per_query_files(tmp_path, oracle
     names = sorted(p.name for p in tmp_path.iterdir())
     assert "q-01-open-the-fridge.ply" in names and "q-02-give-me-the-knife.region.ply" in names
     assert "m-01-open-the-fridge.txt" in names and "q.rrd" in names and (tmp_path / "q.rrd").stat().st_size > 1000
-    from ovaf_app.query import rerun_log
+    from ovaf_app import rerun_tree as tree
 
     got = rrd_contents(tmp_path / "q.rrd")
-    for entity, component in ((rerun_log.ENTITY_CLOUD, "Points3D:positions"), (rerun_log.ENTITY_SCORES, "Points3D:colors"),
-                              (rerun_log.ENTITY_REGIONS, "Points3D:class_ids"), (rerun_log.ENTITY_TARGETS, "Arrows3D:vectors")):
+    q = tree.query_slug("give me the knife", 1)
+    for entity, component in ((tree.CLOUD, "Points3D:positions"), (tree.query_entity(q, tree.SCORES), "Points3D:colors"),
+                              (tree.query_entity(q, tree.REGIONS) + "/0/points", "Points3D:class_ids"),
+                              (tree.query_entity(q, tree.TARGETS), "Arrows3D:vectors")):
         assert component in got.get("/" + entity, set()), (entity, sorted(got))
     # Second run without --force: refused before anything is written, files untouched.
     stamp = out.stat().st_mtime_ns

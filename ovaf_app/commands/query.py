@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", metavar="OUT", help="write SceneFun3D-style mask text (selected point indices, one per line; per query as --ply)")
     p.add_argument("--graspnet", metavar="OUT", help="write GraspNet 17-column grasp array (.npy)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets to a Rerun file")
+    p.add_argument("--rerun-connect", metavar="ADDR", help="also stream them to a running Rerun viewer "
+                        "(PORT, HOST:PORT or rerun+http://HOST:PORT/proxy)")
     p.add_argument("--glb", metavar="OUT.glb", help="write a glTF scene: the cloud as rendered, the selected region "
                         "and a gripper at each target (per query as --ply)")
     p.add_argument("--ros2-bag", metavar="DIR", help="write a rosbag2 folder (MCAP): per query /ovaf/query, "
@@ -64,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError(f"--top-k must be >= 1, got {args.top_k}")
     if args.glb and Path(args.glb).suffix.lower() != ".glb":
         raise OvafError(f"{args.glb}: --glb must be a .glb file")
+    if args.rerun_connect:
+        from ..rerun_tree import connect_url
+
+        connect_url(args.rerun_connect)
     outs = _outputs(args, texts)
     if len({p.resolve() for p in outs}) != len(outs):
         raise OvafError("two outputs would write the same file; give distinct paths")
@@ -119,10 +125,11 @@ def run(args: argparse.Namespace) -> int:
                 from ..query.gltf import write_glb
 
                 write_glb(stage(export.per_query_path(args.glb, i, res.query, len(results))), store, res, force=True)
-        if args.rerun:
+        if args.rerun or args.rerun_connect:
             from ..query.rerun_log import log_results
 
-            log_results(stage(args.rerun), store, results, force=True)
+            log_results(stage(args.rerun) if args.rerun else None, store, results, force=True,
+                        connect=args.rerun_connect)
         if args.ros2_bag:
             from ..query.ros2 import write_ros2_bag
 

@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--point-size", type=float, help="point size in pixels (default: from the image height)")
     p.add_argument("--no-legend", action="store_true", help="omit the legend")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also log cloud, scores, regions and targets to a Rerun file")
+    p.add_argument("--rerun-connect", metavar="ADDR", help="also stream them to a running Rerun viewer "
+                        "(PORT, HOST:PORT or rerun+http://HOST:PORT/proxy)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
@@ -43,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
     check_writable(out, args.force)
     if args.rerun:
         check_writable(args.rerun, args.force)
+    if args.rerun_connect:
+        from ..rerun_tree import connect_url
+
+        connect_url(args.rerun_connect)
     store = SceneStore(args.scene)
     if not (16 <= args.width <= 8192 and 16 <= args.height <= 8192):
         raise OvafError(f"image size {args.width}x{args.height}: width and height must be within 16..8192")
@@ -73,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
                                   legend=not args.no_legend, force=args.force, timings=timings)
     print(f"wrote {path} ({args.width}x{args.height}, view {args.view}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
           f"(render {timings.get('render_ms', 0):.0f} ms)")
-    if args.rerun:
+    if args.rerun or args.rerun_connect:
         from ..render.rerun_log import write_recording
 
-        print(f"wrote {write_recording(args.rerun, store, [result] if result else [], force=args.force)}")
+        rrd = write_recording(args.rerun, store, [result] if result else [], force=args.force,
+                              connect=args.rerun_connect)
+        print(f"wrote {rrd}" if rrd else f"sent to the Rerun viewer at {args.rerun_connect}")
     return 0

@@ -1,6 +1,6 @@
 """`--rerun FILE.rrd`: log frames, detections, heatmaps and labelled points with rerun-sdk (headless save).
 
-Entity paths (stable; open the file with `rerun FILE.rrd`):
+Entity paths are those of ovaf's one tree (ovaf_app/rerun_tree.py; open the file with `rerun FILE.rrd`):
   world/cloud                      the scene's reference cloud (static)
   world/labels                     labelled points coloured by affordance id (background grey, static)
   world/camera                     Transform3D (camera-to-world) + Pinhole of the colour image, per frame
@@ -15,20 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import OvafError
+from .. import rerun_tree as tree
 from ..scene.model import Frame
 from ..scene.store import SceneStore
 from .base import FrameLabels
 from .labelset import LabelSet
 
-APP_ID = "ovaf"
-TIMELINE = "frame"
-CLOUD = "world/cloud"
-LABELS = "world/labels"
-CAMERA = "world/camera"
-IMAGE = "world/camera/image"
-DETECTIONS = "world/camera/image/detections"
-HEATMAP = "world/camera/image/heatmap"
+APP_ID = tree.APP_ID
+TIMELINE = tree.FRAME_TIMELINE
+CLOUD, LABELS, CAMERA, IMAGE = tree.CLOUD, tree.LABELS, tree.CAMERA, tree.IMAGE
+DETECTIONS, HEATMAP = tree.DETECTIONS, tree.HEATMAP
 MAX_LOGGED_POINTS = 300_000
 JPEG_QUALITY = 85  # images are stored JPEG-compressed: a 60-frame capture stays a few MB
 
@@ -47,19 +43,19 @@ class RerunLogger:
     """Writes one .rrd recording; call log_frame per labelled frame, log_labels at the end, close()."""
 
     def __init__(self, path: str | Path, store: SceneStore | None = None):
-        try:
-            import rerun as rr
-        except ImportError:
-            raise OvafError("--rerun needs rerun-sdk (pip install 'ovaf[rerun]')") from None
+        rr = tree.import_rerun()
         self.rr = rr
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp")
-        self.rec = rr.RecordingStream(APP_ID)
-        self.rec.save(str(self.tmp))
+        self.rec = tree.open_stream(self.tmp, None, tree.blueprint(frames=True))
         self.step = 0
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        if store is not None:
+        if store is None:
+            self.rec.log(tree.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        else:
+            from ..render.views import scene_up
+
+            self.rec.log(tree.WORLD, tree.view_coordinates(rr, scene_up(store)), static=True)
             cloud = store.cloud()
             idx = _subsample(len(cloud), MAX_LOGGED_POINTS)
             self.rec.log(CLOUD, rr.Points3D(cloud.xyz[idx], colors=cloud.rgb[idx], radii=0.004), static=True)
