@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     write_targets_json(out / "targets.json", results, store, force=True)
     write_results_json(out / "results.json", results, force=True)
 
-    report = {}
+    report: dict = {}
     if store.has_ground_truth:
         queries = store.queries()
         report = evaluate(store, engine.run([q["text"] for q in queries]), queries)
@@ -80,6 +80,12 @@ def run(args: argparse.Namespace) -> int:
                 import cv2
 
                 cv2.imwrite(str(dest / (png.stem + ".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 88])
+    from ..render.report import write_report
+
+    by_text = {q["query"]: q for q in report.get("queries", [])}
+    page = write_report(out / "report.html", store, results, truth=[by_text.get(r.query) for r in results],
+                        summary=report or None, render=not args.no_render, force=True, title=f"ovaf demo: {store.name}")
+    print(f"demo: report {page}")
     print(f"demo: {len(results)} queries, {len(shots)} screenshots, outputs in {out} ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -16,6 +16,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--field", help="trained field (.ovaf) of the scene")
     p.add_argument("--queries", metavar="FILE", help="queries JSON like the scene's queries.json (default: that file)")
     p.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
+    p.add_argument("--report", metavar="OUT.html", help="write a self-contained HTML page: per query its picture, "
+                        "histogram, regions, IoU and hit/miss; a summary table; the scene's overview")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--threshold", type=float, help="manual similarity threshold (default: histogram peak)")
     g.add_argument("--top-k", type=int, metavar="N", help="select the N best-scoring points instead")
@@ -57,6 +59,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.json:
         check_writable(args.json, args.force)
+    if args.report:
+        import os
+
+        if Path(args.report).suffix.lower() not in (".html", ".htm"):
+            raise OvafError(f"{args.report}: --report must be an .html file")
+        check_writable(args.report, args.force)
+        os.environ.setdefault("EGL_PLATFORM", "surfaceless")  # before open3d is imported
+        from ..render import offscreen
+
+        offscreen.start_probe()  # overlaps the EGL probe with loading and querying
     store = SceneStore(args.scene)
     if not store.has_ground_truth:
         raise OvafError(f"{store.path}: scene has no ground truth (labels.json + part_ids.npy) to evaluate against")
@@ -79,4 +91,8 @@ def run(args: argparse.Namespace) -> int:
           f"({report['n_queries']} queries)")
     if args.json:
         write_json(args.json, report)
+    if args.report:
+        from ..render.report import write_report
+
+        print(f"wrote {write_report(args.report, store, results, truth=report['queries'], summary=report, force=True)}")
     return 0
