@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     write_targets_json(out / "targets.json", results, store, force=True)
     write_results_json(out / "results.json", results, force=True)
 
-    report = {}
+    report: dict = {}
     if store.has_ground_truth:
         queries = store.queries()
         report = evaluate(store, engine.run([q["text"] for q in queries]), queries)
@@ -86,6 +86,12 @@ def run(args: argparse.Namespace) -> int:
                 if ok:
                     with atomic_path(dest / (png.stem + ".jpg")) as tmp:
                         tmp.write_bytes(buf.tobytes())
+    from ..render.report import write_report
+
+    by_text = {q["query"]: q for q in report.get("queries", [])}
+    page = write_report(out / "report.html", store, results, truth=[by_text.get(r.query) for r in results],
+                        summary=report or None, render=not args.no_render, force=True, title=f"ovaf demo: {store.name}")
+    print(f"demo: report {page}")
     print(f"demo: {len(results)} queries, {len(shots)} screenshots, outputs in {out} ({time.perf_counter() - t0:.0f} s)")
     return 0
 

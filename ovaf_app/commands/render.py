@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--point-size", type=float, help="point size in pixels (default: from the image height)")
     p.add_argument("--no-legend", action="store_true", help="omit the legend")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also log cloud, scores, regions and targets to a Rerun file")
+    p.add_argument("--rerun-connect", metavar="ADDR", help="also stream them to a running Rerun viewer "
+                        "(PORT, HOST:PORT or rerun+http://HOST:PORT/proxy)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
@@ -48,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
             raise OvafError("--out and --rerun would write the same file; give distinct paths")
     outs = [out] + ([Path(args.rerun)] if args.rerun else [])
     check_apart(outs, [args.scene] + ([args.field, features_path_for(args.field)] if args.field else []))
+    if args.rerun_connect:
+        from ..rerun_tree import connect_url
+
+        connect_url(args.rerun_connect)
     store = SceneStore(args.scene)
     if not (16 <= args.width <= 8192 and 16 <= args.height <= 8192):
         raise OvafError(f"image size {args.width}x{args.height}: width and height must be within 16..8192")
@@ -85,4 +91,9 @@ def run(args: argparse.Namespace) -> int:
           f"(render {timings.get('render_ms', 0):.0f} ms)")
     if args.rerun:
         print(f"wrote {args.rerun}")
+    if args.rerun_connect:
+        from ..render.rerun_log import write_recording
+
+        write_recording(None, store, [result] if result else [], connect=args.rerun_connect)
+        print(f"sent to the Rerun viewer at {args.rerun_connect}")
     return 0
