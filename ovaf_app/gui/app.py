@@ -12,6 +12,7 @@ import os
 import threading
 import time
 import traceback
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -21,8 +22,9 @@ import numpy as np
 from ..errors import OvafError
 from ..render import views
 from ..render.colors import BACKGROUND_O3D, HIGHLIGHT_RGB, point_colors, selected_indices, srgb_to_linear
-from ..render.geometry import cloud_geometry, material, target_meshes
+from ..render.geometry import material, target_meshes
 from .histogram import histogram_image
+from . import screen
 from .model import Answer, Loaded, SessionModel
 from .settings import (COLOR_LABELS, COLOR_MODES, TARGET_LABELS, TARGET_STYLES, THRESHOLD_LABELS, THRESHOLD_MODES,
                        Settings)
@@ -30,6 +32,8 @@ from .worker import Worker
 
 WINDOW_TITLE = "ovaf: open-vocabulary affordance fields"
 CLOUD = "cloud"
+SCENE_DEADLINE_S = 120.0    # automation waits this long for the scene's first frame before going on
+ANSWER_DEADLINE_S = 30.0    # ... and this long for an answer's highlight (it may be hidden behind other points)
 BENCH_QUERIES = ["open the drawer", "pick up the mug by its handle", "twist off the bottle cap",
                  "pull the knob", "pour some water", "close the drawer", "lift the cup"]
 
@@ -51,7 +55,7 @@ class Automation:
 class OvafWindow:
     def __init__(self, scene: str | Path | None, field_path: str | Path | None, settings: Settings | None = None,
                  automation: Automation | None = None, rerun: str | Path | None = None,
-                 size: tuple[int, int] = (1280, 800), sample: str | None = None):
+                 size: tuple[int, int] = (1280, 800), sample: str | None = None, prefetched: Future | None = None):
         import open3d as o3d
 
         self.o3d = o3d
@@ -66,12 +70,19 @@ class OvafWindow:
         self.exit_code = 0
         self.report: dict[str, Any] = {"enter_to_drawn_ms": [], "query_ms": [], "apply_ms": []}
         self._geom = None                # the displayed tensor point cloud
+        self._colour_key = None          # (id(answer), colour mode, threshold) the cloud's colours show; None: RGB
+        self._colour_answer = None
         self._n_targets = 0
         self._fly_gen = 0
         self._pending_draw: Answer | None = None
         self._closed = False
         self._applying = False
         self._auto_enter = -1.0
+        self.last_screenshot_camera: dict | None = None  # view/projection/viewport of the last screenshot
+        self._t_start = _process_start()  # perf_counter time the process started
+        self._scene_gen = 0               # bumped per loaded scene: stale screen watches drop their result
+        self._scene_shown = False         # the current scene's first frame has been seen on screen
+        self._after_scene: list[Callable[[], None]] = []
 
         self.window = w = self.app.create_window(WINDOW_TITLE, *size)
         self.worker = Worker(lambda cb: self.app.post_to_main_thread(w, self._guard(cb)))
@@ -87,13 +98,14 @@ class OvafWindow:
         w.set_on_layout(self._on_layout)
         w.set_on_close(self._on_close)
         self._build_menu(gui)
+        self._on_layout(None)  # frames known now: the first load frames the camera for the real view size
         self.apply_settings()
         if self.auto and self.auto.quit:
             threading.Thread(target=self._watchdog, daemon=True).start()
         if sample is not None:
             self._start_sample(sample)
         elif scene is not None:
-            self.start_load(scene, field_path)
+            self.start_load(scene, field_path, prefetched)
         else:
             self._status("Open a scene (File > Open scene...) and its field (File > Open field...)")
 
@@ -226,6 +238,10 @@ class OvafWindow:
 
     def _recolor(self) -> None:
         ans = self.model.answer
+        key = None if ans is None else (id(ans), self.settings.color_mode, self._threshold())
+        if key == self._colour_key:
+            return  # the cloud already shows these colours: no second upload of a big cloud
+        self._colour_key, self._colour_answer = key, ans  # holding the answer keeps its id from being reused
         colours = point_colors(self.model.store.cloud().rgb, ans.result if ans else None, self.settings.color_mode,
                                self._threshold())
         self._geom.point.colors = self.o3d.core.Tensor(srgb_to_linear(colours))
@@ -265,25 +281,33 @@ class OvafWindow:
 
         self.worker.submit("load", build, lambda paths: self.start_load(*paths), self._on_error)
 
-    def start_load(self, scene: str | Path, field_path: str | Path | None) -> None:
+    def start_load(self, scene: str | Path, field_path: str | Path | None, prefetched: Future | None = None) -> None:
+        """Load a scene on the worker (taking it from `prefetched`, a read started earlier, when given), then
+        show it and load its field."""
         self._status(f"Loading {scene} ...")
         t0 = time.perf_counter()
-        self.worker.submit("load", lambda: SessionModel.load_scene(scene),
-                           lambda store: self._on_scene(store, field_path, t0), self._on_error)
+        f = self.widget3d.frame
+        width, height = max(f.width, 64), max(f.height, 64)
 
-    def _on_scene(self, store, field_path, t0: float) -> None:
+        def load():
+            store = prefetched.result() if prefetched is not None else SessionModel.load_scene(scene)
+            return store, SessionModel.display(store, width, height)
+        self.worker.submit("load", load, lambda loaded: self._on_scene(*loaded, field_path, t0), self._on_error)
+
+    def _on_scene(self, store, display, field_path, t0: float) -> None:
         self.model.set_loaded(Loaded(store, None, None, time.perf_counter() - t0))
         cloud = store.cloud()
         self.widget3d.scene.clear_geometry()
         self._n_targets = 0
-        self._geom = cloud_geometry(cloud.xyz, cloud.rgb)
+        self._geom, cam = display
+        self._colour_key = None
         self.widget3d.scene.add_geometry(CLOUD, self._geom, material(point_size=self.settings.point_size))
-        cam = views.overview_camera(store, max(self.widget3d.frame.width, 64), max(self.widget3d.frame.height, 64))
         self.widget3d.setup_camera(50.0, self.widget3d.scene.bounding_box, self.widget3d.scene.bounding_box.get_center())
         self._look(cam)
         self._show_regions()
         self.apply_settings()
         self.report.update(scene=str(store.path), points=len(cloud), load_scene_s=time.perf_counter() - t0)
+        self._watch_scene()
         if field_path is None:
             self._status(f"{store.name}: {len(cloud):,} points. No field: open one (File > Open field...) to run instructions.")
             self._automation_next("no field")
@@ -299,10 +323,57 @@ class OvafWindow:
         self._status(f"{self.model.store.name}: {len(self.model.store.cloud()):,} points, field {Path(field_path).name} "
                      f"ready (loaded in {time.perf_counter() - t1:.1f} s). Type an instruction and press Enter.")
         if self.auto and self.auto.query:
-            self.instruction.text_value = self.auto.query
-            self._on_instruction(self.auto.query)  # exactly what Enter does
+            def type_query() -> None:
+                self.instruction.text_value = self.auto.query
+                self._on_instruction(self.auto.query)  # exactly what Enter does
+            self._when_scene_shown(type_query)
         else:
             self._automation_next("field loaded")
+
+    # --- the scene on screen ---------------------------------------------------------------------
+    def _watch_scene(self) -> None:
+        """Record when the loaded scene is first seen on screen (`first_frame_s`), then run what waited
+        for it: poll the X server's pixels where sample points land until enough show their colour;
+        without an X grab, once the renderer has drawn a frame with it."""
+        self._scene_gen += 1
+        self._scene_shown = False
+        gen, cloud = self._scene_gen, self.model.store.cloud()
+        rng = np.random.default_rng(0)
+        idx = np.unique(rng.integers(0, len(cloud), min(len(cloud), screen.SAMPLE_POINTS)))
+        probe = (screen.screen_samples(self.window, self.widget3d, cloud.xyz[idx], screen.SCENE_BOX, screen.SCENE_PIXELS)
+                 if screen.grab_available() else None)
+        if probe is None:
+            self.widget3d.scene.scene.render_to_image(lambda _img: self.app.post_to_main_thread(
+                self.window, self._guard(lambda: self._scene_seen(gen, time.perf_counter(), "render"))))
+            return
+        bbox, pix, ok = probe
+        shown = screen.shows_colours(cloud.rgb[idx][ok])
+
+        def poll() -> None:
+            t = screen.wait_until(bbox, pix, shown, SCENE_DEADLINE_S, stop=lambda: gen != self._scene_gen or self._closed,
+                                  interval_s=screen.SCENE_POLL_S)
+            self.app.post_to_main_thread(self.window, self._guard(lambda: self._scene_seen(gen, t, "screen")))
+        threading.Thread(target=poll, daemon=True).start()
+        self.window.post_redraw()
+
+    def _scene_seen(self, gen: int, t: float | None, how: str) -> None:
+        if gen != self._scene_gen:
+            return
+        self._scene_shown = True
+        self.report["first_frame_s"] = None if t is None else t - self._t_start
+        self.report["first_frame_check"] = how if t is not None else f"not seen within {SCENE_DEADLINE_S:.0f} s"
+        if t is None:
+            self._status(f"The scene was not seen on screen within {SCENE_DEADLINE_S:.0f} s.")
+        waiting, self._after_scene = self._after_scene, []
+        for fn in waiting:
+            self._guard(fn)()
+
+    def _when_scene_shown(self, fn: Callable[[], None]) -> None:
+        """Run fn now if the current scene has been seen on screen, else once it is."""
+        if self._scene_shown:
+            fn()
+        else:
+            self._after_scene.append(fn)
 
     # --- instruction -> answer ------------------------------------------------------------------
     def _on_instruction(self, text: str) -> None:
@@ -348,44 +419,23 @@ class OvafWindow:
     def _watch_drawn(self, ans: Answer) -> None:
         """Call _drawn once the highlight is on screen: poll the X server's pixels where sample points of the
         best region land (true "drawn" time); without an X grab, once a frame with it has been rendered."""
-        probe = self._screen_probe(ans)
+        probe = None
+        if ans.result.regions and screen.grab_available():
+            idx = np.asarray(ans.result.regions[0].point_indices)
+            idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 200)).astype(np.int64)]
+            probe = screen.screen_samples(self.window, self.widget3d, self.model.store.cloud().xyz[idx], screen.SCENE_BOX)
         if probe is None:
             self.widget3d.scene.scene.render_to_image(lambda _img: self.app.post_to_main_thread(
                 self.window, self._guard(self._drawn)))
             return
-        bbox, pix = probe
+        bbox, pix, _ = probe
+        shown = screen.shows_highlight(max(3, len(pix) // 20))
 
         def poll() -> None:
-            from PIL import ImageGrab
-            from ..render.colors import highlight_pixel_mask
-            display = os.environ.get("DISPLAY")
-            deadline = time.perf_counter() + 10.0
-            need = max(3, len(pix) // 20)
-            seen = False
-            while time.perf_counter() < deadline:
-                img = np.asarray(ImageGrab.grab(bbox=bbox, xdisplay=display).convert("RGB"))
-                if highlight_pixel_mask(img)[pix[:, 1], pix[:, 0]].sum() >= need:
-                    seen = True
-                    break
-                time.sleep(0.015)  # gentle: Xvfb also has to take the GUI's frames
-            t = time.perf_counter() if seen else None  # None: never seen (occluded/off screen), not timed
-            self.app.post_to_main_thread(self.window, self._guard(lambda: self._drawn(t, timed=seen)))
+            t = screen.wait_until(bbox, pix, shown, ANSWER_DEADLINE_S, stop=lambda: self._closed)
+            # t None: never seen (occluded or off screen), not timed
+            self.app.post_to_main_thread(self.window, self._guard(lambda: self._drawn(t, timed=t is not None)))
         threading.Thread(target=poll, daemon=True).start()
-
-    def _screen_probe(self, ans: Answer):
-        """(screen bbox, sample pixels inside it) of the best region's points, or None."""
-        if not ans.result.regions or _grab_window(self.window, probe_only=True) is None:
-            return None
-        idx = np.asarray(ans.result.regions[0].point_indices)
-        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 200)).astype(np.int64)]
-        px = _project_widget_many(self.widget3d, self.model.store.cloud().xyz[idx])
-        if len(px) < 5:
-            return None
-        of, wf = self.window.os_frame, self.widget3d.frame
-        sx = np.rint(px[:, 0] + of.x + wf.x).astype(int)
-        sy = np.rint(px[:, 1] + of.y + wf.y).astype(int)
-        x0, y0 = int(sx.min()) - 1, int(sy.min()) - 1
-        return (x0, y0, int(sx.max()) + 2, int(sy.max()) + 2), np.stack([sx - x0, sy - y0], 1)
 
     def _drawn(self, t: float | None = None, timed: bool = True) -> None:
         ans, self._pending_draw = self._pending_draw, None
@@ -509,21 +559,26 @@ class OvafWindow:
 
         def on_depth(depth_image) -> None:
             depth = np.asarray(depth_image)
-            x0, x1 = max(0, x - 3), min(depth.shape[1], x + 4)
-            y0, y1 = max(0, y - 3), min(depth.shape[0], y + 4)
+            r = PICK_RADIUS_PX
+            x0, x1 = max(0, x - r), min(depth.shape[1], x + r + 1)
+            y0, y1 = max(0, y - r), min(depth.shape[0], y + r + 1)
             win = depth[y0:y1, x0:x1]
             if win.size == 0 or float(win.min()) >= 1.0:  # clicked on the background
                 self.app.post_to_main_thread(self.window, lambda: self._on_picked({"hit": False}, on_done))
                 return
-            yy, xx = np.unravel_index(int(np.argmin(win)), win.shape)
-            world = np.asarray(self.widget3d.scene.camera.unproject(x0 + xx, y0 + yy, float(win.min()), f.width, f.height))
+            # the drawn pixel nearest the click (a sparse cloud has gaps between its points), frontmost on ties
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            cost = np.where(win < 1.0, (xx - x) ** 2 + (yy - y) ** 2 + win, np.inf)
+            k = np.unravel_index(int(np.argmin(cost)), win.shape)
+            hx, hy, d = int(xx[k]), int(yy[k]), float(win[k])
+            world = np.asarray(self.widget3d.scene.camera.unproject(hx, hy, d, f.width, f.height))
             store, engine = self.model.store, self.model.engine
 
             def lookup() -> dict:
                 idx, dist = self.model.nearest_point(world)
                 desc = self.model.describe(engine, idx) if engine is not None else []
                 return {"hit": True, "index": idx, "distance": dist, "xyz": world.tolist(), "descriptions": desc,
-                        "part": _gt_part(store, idx)}
+                        "part": _gt_part(store, idx), "hit_pixel": [hx, hy]}
             self.worker.submit("pick", lookup, lambda info: self._on_picked(info, on_done), self._on_error)
 
         self.widget3d.scene.scene.render_to_depth_image(on_depth)
@@ -571,15 +626,22 @@ class OvafWindow:
         path = Path(path)
 
         def grab() -> None:
-            img = _grab_window(self.window)
+            view, proj = screen.camera_matrices(self.widget3d)
+            wf = self.widget3d.frame
+            camera = {"view": view.tolist(), "projection": proj.tolist()}
+            img = screen.grab_window(self.window)
             if img is None:  # no X grab available: the 3D view alone
-                self.widget3d.scene.scene.render_to_image(
-                    lambda im: self.app.post_to_main_thread(self.window, self._guard(lambda: finish(np.asarray(im)))))
+                camera["viewport"] = [0, 0, wf.width, wf.height]
+                self.widget3d.scene.scene.render_to_image(lambda im: self.app.post_to_main_thread(
+                    self.window, self._guard(lambda: finish(np.asarray(im), camera))))
             else:
-                finish(img)
+                of = self.window.os_frame
+                camera["viewport"] = [wf.x + min(of.x, 0), wf.y + min(of.y, 0), wf.width, wf.height]
+                finish(img, camera)
 
-        def finish(img: np.ndarray) -> None:
+        def finish(img: np.ndarray, camera: dict) -> None:
             from ..render.offscreen import write_png
+            self.last_screenshot_camera = camera
             out = write_png(path, np.ascontiguousarray(img[..., :3]), force=True)
             self._status(f"Wrote {out}")
             if on_done:
@@ -680,7 +742,7 @@ class OvafWindow:
                 self.app.post_to_main_thread(self.window, self._guard(type_next))
             threading.Thread(target=later, daemon=True).start()
             return
-        self._run_exports()
+        self._when_scene_shown(self._run_exports)
 
     def _run_exports(self) -> None:
         a = self.auto
@@ -703,7 +765,8 @@ class OvafWindow:
         if ans is not None and ans.result.regions and a.report is not None:
             steps.append(self._pick_best_region)
         if a.screenshot is not None:
-            steps.append(lambda nxt: self.save_screenshot(a.screenshot, lambda p: (self.report.update(screenshot=str(p)), nxt())))
+            steps.append(lambda nxt: self.save_screenshot(a.screenshot, lambda p: (
+                self.report.update(screenshot=str(p), screenshot_camera=self.last_screenshot_camera), nxt())))
 
         def chain(i: int) -> None:
             if i == len(steps):
@@ -715,13 +778,14 @@ class OvafWindow:
     def _pick_best_region(self, nxt: Callable[[], None]) -> None:
         """Ctrl-click, programmatically: pick the pixel where the best region's centroid is drawn."""
         region = self.model.answer.result.regions[0]
-        px = _project_widget(self.widget3d, region.centroid)
+        px, ok = screen.project_widget(self.widget3d, np.asarray(region.centroid)[None])
+        px = px[0] if ok[0] else None
         if px is None:
             self.report["pick"] = {"hit": False, "reason": "region centroid off screen"}
             nxt()
             return
         def done(info: dict) -> None:
-            info = dict(info)
+            info = dict(info, pixel=[int(px[0]), int(px[1])])  # where it clicked, in 3D-view pixels
             info["descriptions"] = [[d, float(s)] for d, s in info.get("descriptions", [])]
             self.report["pick"] = info
             nxt()
@@ -767,6 +831,7 @@ class OvafWindow:
 
 # --- helpers ----------------------------------------------------------------------------------------
 PICK_LINES, STATUS_LINES = 6, 4
+PICK_RADIUS_PX = 8  # Ctrl-click: take the drawn point nearest the cursor within this many pixels
 
 
 def _labelled_combo(gui, grid, label: str, items: list[str], on_change: Callable) -> Any:
@@ -804,49 +869,14 @@ def _gt_part(store, index: int) -> int | None:
         return None
 
 
-def _project_widget(widget3d, xyz) -> tuple[float, float] | None:
-    """Widget pixel of a world point under the widget's current camera, None if off screen."""
-    cam = widget3d.scene.camera
-    view = np.asarray(cam.get_view_matrix(), np.float64)
-    proj = np.asarray(cam.get_projection_matrix(), np.float64)
-    p = proj @ view @ np.append(np.asarray(xyz, np.float64), 1.0)
-    if p[3] <= 0:
-        return None
-    ndc = p[:3] / p[3]
-    f = widget3d.frame
-    x, y = (ndc[0] + 1) / 2 * f.width, (1 - ndc[1]) / 2 * f.height
-    return (x, y) if 0 <= x < f.width and 0 <= y < f.height else None
-
-
-def _project_widget_many(widget3d, xyz: np.ndarray) -> np.ndarray:
-    """Widget pixels (M,2) of the world points that land inside the widget under its current camera."""
-    cam = widget3d.scene.camera
-    m = np.asarray(cam.get_projection_matrix(), np.float64) @ np.asarray(cam.get_view_matrix(), np.float64)
-    p = np.c_[np.asarray(xyz, np.float64), np.ones(len(xyz))] @ m.T
-    p = p[p[:, 3] > 1e-9]
-    ndc = p[:, :3] / p[:, 3:4]
-    f = widget3d.frame
-    x, y = (ndc[:, 0] + 1) / 2 * f.width, (1 - ndc[:, 1]) / 2 * f.height
-    ok = (x >= 0) & (x < f.width - 1) & (y >= 0) & (y < f.height - 1)
-    return np.stack([x[ok], y[ok]], 1)
-
-
-def _grab_window(window, probe_only: bool = False) -> np.ndarray | None:
-    """The window's pixels from the X server (the whole window, panel included); None when unavailable."""
+def _process_start() -> float:
+    """The perf_counter time at which this process started (now, if the OS cannot say)."""
     try:
-        from PIL import ImageGrab
+        import psutil
 
-        shot = ImageGrab.grab(bbox=(0, 0, 1, 1) if probe_only else None, xdisplay=os.environ.get("DISPLAY") or None)
-    except Exception:  # no XCB support or no X server: caller falls back to the 3D view
-        return None
-    if probe_only:
-        return np.asarray(shot)
-    r = window.os_frame
-    x0, y0 = max(0, r.x), max(0, r.y)
-    x1, y1 = min(shot.width, r.x + r.width), min(shot.height, r.y + r.height)
-    if x1 <= x0 or y1 <= y0:
-        return None
-    return np.asarray(shot.convert("RGB").crop((x0, y0, x1, y1)))
+        return time.perf_counter() - max(0.0, time.time() - psutil.Process().create_time())
+    except Exception:  # noqa: BLE001 - a timing reference only
+        return time.perf_counter()
 
 
 def x_display_error() -> str | None:
@@ -875,11 +905,22 @@ def run_gui(scene: str | Path | None, field_path: str | Path | None, settings: S
             automation: Automation | None = None, rerun: str | Path | None = None,
             size: tuple[int, int] = (1280, 800), sample: str | None = None) -> int:
     """Open the window and run the event loop until it closes; returns the exit code."""
+    prefetched = None
+    if scene is not None:  # read the cloud while Open3D loads and starts
+        prefetched = Future()
+        threading.Thread(target=_run_into, args=(prefetched, SessionModel.load_scene, scene), daemon=True).start()
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     app = o3d.visualization.gui.Application.instance
     app.initialize()
-    win = OvafWindow(scene, field_path, settings, automation, rerun, size, sample)
+    win = OvafWindow(scene, field_path, settings, automation, rerun, size, sample, prefetched)
     app.run()
     return win.exit_code
+
+
+def _run_into(future: Future, fn: Callable[..., Any], *args: Any) -> None:
+    try:
+        future.set_result(fn(*args))
+    except BaseException as exc:  # noqa: BLE001 - handed to whoever waits on the future
+        future.set_exception(exc)

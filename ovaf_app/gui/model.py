@@ -49,6 +49,15 @@ class SessionModel:
         return store
 
     @staticmethod
+    def display(store: SceneStore, width: int, height: int):
+        """(tensor point cloud with display colours, overview Camera for a width x height view) of the scene."""
+        from ..render.geometry import cloud_geometry
+        from ..render.views import overview_camera
+
+        cloud = store.cloud()
+        return cloud_geometry(cloud.xyz, cloud.rgb), overview_camera(store, width, height)
+
+    @staticmethod
     def load_field(store: SceneStore, field_path: str | Path | None) -> object | None:
         if field_path is None:
             return None
