@@ -307,7 +307,8 @@ class OvafWindow:
         self._show_regions()
         self.apply_settings()
         self.report.update(scene=str(store.path), points=len(cloud), load_scene_s=time.perf_counter() - t0)
-        self._watch_scene()
+        if self.auto is not None:  # only automated steps wait for it
+            self._watch_scene()
         if field_path is None:
             self._status(f"{store.name}: {len(cloud):,} points. No field: open one (File > Open field...) to run instructions.")
             self._automation_next("no field")
