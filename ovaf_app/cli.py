@@ -20,6 +20,7 @@ COMMANDS = {
     "eval": "evaluate a field against a scene's ground truth, or run the benchmark",
     "bench": "measure speed and memory on this machine",
     "demo": "build, train, query, evaluate and render the sample scene headlessly",
+    "batch": "ingest, train and evaluate many captures (locally or on a Ray cluster)",
 }
 
 
