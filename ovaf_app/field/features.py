@@ -4,14 +4,19 @@ Each head ("visual", "affordance") is stored as an orthonormal basis B (D x k, f
 coefficients C (N x k, float16) with f_hat = B c. Cosine similarity with a query q is then exactly
 C @ (B^T q / |q|) for the reconstructed features: one (N x k) half-precision mat-vec per head.
 The field's outputs live near the span of a few dozen label embeddings, so k = 32 loses little.
+
+Files are safetensors (a JSON header, then each tensor's raw little-endian bytes): `load(path, mmap=True)`
+maps the tensors straight from the file (copy-on-write pages, read on first touch) instead of reading them,
+and `write_streaming` writes a file block by block without holding its tensors in memory.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import json
+import struct
 import numpy as np
 import torch
 
@@ -108,7 +113,18 @@ class FeatureCache:
         return FeatureCache._read(path, tensors=False).meta
 
     @staticmethod
-    def load(path: str | Path) -> "FeatureCache":
+    def load(path: str | Path, mmap: bool = False) -> "FeatureCache":
+        """The cache with its tensors read into memory, or with `mmap` mapped from the file (the file must not
+        be replaced while the cache is in use; replacing it by rename, as every ovaf write does, is safe)."""
+        if mmap:
+            meta, arrays = map_safetensors(path)
+            heads = {}
+            for h in sorted({k.split(".")[0] for k in arrays}):
+                if f"{h}.basis" not in arrays or f"{h}.coef" not in arrays:
+                    raise InputError(path, f"not a valid feature cache (head {h!r} lacks basis or coef)")
+                heads[h] = HeadFeatures(torch.from_numpy(np.array(arrays[f"{h}.basis"], np.float32)),
+                                        torch.from_numpy(arrays[f"{h}.coef"]))
+            return FeatureCache(heads, json.loads(meta.get("ovaf_meta", "{}")))
         return FeatureCache._read(path, tensors=True)
 
     @staticmethod
@@ -129,3 +145,60 @@ class FeatureCache:
         except Exception as exc:  # safetensors raises several types for corrupt files
             raise InputError(p, f"not a valid feature cache ({exc})") from None
         return FeatureCache(heads, meta)
+
+
+_DTYPES = {"F16": np.float16, "F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64,
+           "U8": np.uint8, "I8": np.int8, "I16": np.int16}
+_CODES = {np.dtype(v).str: k for k, v in _DTYPES.items()}
+
+
+def map_safetensors(path: str | Path) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+    """(metadata, name -> array mapped copy-on-write from the file) of a safetensors file; nothing is read but
+    the header. Tensors of a dtype without a numpy twin, or misaligned for theirs, are refused."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "feature cache not found (re-run `ovaf train`)")
+    size = p.stat().st_size
+    try:
+        with open(p, "rb") as fh:
+            (n,) = struct.unpack("<Q", fh.read(8))
+            if not 2 <= n <= min(size - 8, 100 << 20):
+                raise ValueError(f"header length {n} does not fit the file's {size} bytes")
+            header = json.loads(fh.read(n))
+        base = 8 + n
+        meta = header.pop("__metadata__", None) or {}
+        arrays = {}
+        for name, t in header.items():
+            dt = np.dtype(_DTYPES[t["dtype"]])
+            shape, (a, b) = tuple(int(x) for x in t["shape"]), t["data_offsets"]
+            if b - a != int(np.prod(shape, dtype=np.int64)) * dt.itemsize or base + b > size or (base + a) % dt.itemsize:
+                raise ValueError(f"tensor {name} has a bad extent or alignment")
+            arrays[name] = (np.memmap(p, dtype=dt, mode="c", offset=base + a, shape=shape) if b > a
+                            else np.zeros(shape, dt))
+    except (OSError, ValueError, KeyError, TypeError, struct.error) as exc:
+        raise InputError(p, f"not a valid feature cache ({exc})") from None
+    return meta, arrays
+
+
+def write_streaming(path: str | Path, specs: dict[str, tuple[Any, tuple[int, ...]]], metadata: dict[str, str],
+                    blocks: Callable[[str], Iterable[np.ndarray]]) -> None:
+    """Write a safetensors file atomically, tensor by tensor in `specs` order (name -> (numpy dtype, shape));
+    `blocks(name)` yields the tensor's rows in order as arrays of that dtype (any number of rows each)."""
+    header: dict[str, Any] = {"__metadata__": dict(metadata)}
+    offset = 0
+    for name, (dt, shape) in specs.items():
+        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dt).itemsize
+        header[name] = {"dtype": _CODES[np.dtype(dt).str], "shape": list(shape), "data_offsets": [offset, offset + nbytes]}
+        offset += nbytes
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)  # data starts 8-byte aligned, as safetensors writes it
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(struct.pack("<Q", len(raw)) + raw)
+        for name, (dt, shape) in specs.items():
+            want, got = header[name]["data_offsets"][1] - header[name]["data_offsets"][0], 0
+            for blk in blocks(name):
+                b = np.ascontiguousarray(blk, dtype=dt)
+                fh.write(memoryview(b).cast("B"))
+                got += b.nbytes
+            if got != want:
+                raise ValueError(f"{name}: wrote {got} bytes, expected {want}")

@@ -39,7 +39,7 @@ from ..field.io import check_compatible, read_field_meta
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
-from . import vocab
+from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .regions import find_regions
 from .result import QueryResult
@@ -158,14 +158,19 @@ class QueryEngine:
 
     def __init__(self, store: SceneStore, field_path: str | Path, weights: dict[str, float] | None = None,
                  threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
-                 observed: float | None = None):
+                 observed: float | None = None, mmap: bool | None = None):
+        """`mmap`: map the feature cache and keep the load-time blending in a file beside it (query/prepared.py)
+        instead of reading and blending it in memory; default: for caches of at least MMAP_MIN_BYTES."""
         field_path = Path(field_path)
         # The header is read (and the file's extent checked) although queries use only the feature cache, so a
         # truncated or foreign field file is refused rather than answered from whatever cache sits beside it.
         check_compatible(field_path, read_field_meta(field_path), scene_fingerprint=store.fingerprint)
         fpath = features_path_for(field_path)
-        cache = FeatureCache.load(fpath)
-        self._init(store, cache, fpath, weights, threshold_config, smoothing, observed)
+        if mmap is None:
+            mmap = fpath.is_file() and fpath.stat().st_size >= prepared.MMAP_MIN_BYTES
+        cache = FeatureCache.load(fpath, mmap=bool(mmap))
+        self._init(store, cache, fpath, weights, threshold_config, smoothing, observed,
+                   prepared_from=fpath if mmap else None)
 
     @classmethod
     def from_cache(cls, store: SceneStore, cache: FeatureCache, weights: dict[str, float] | None = None,
@@ -177,7 +182,8 @@ class QueryEngine:
         return eng
 
     def _init(self, store: SceneStore, cache: FeatureCache, where: Any, weights: dict[str, float] | None,
-              threshold_config: ThresholdConfig | None, smoothing: float | None, observed: float | None) -> None:
+              threshold_config: ThresholdConfig | None, smoothing: float | None, observed: float | None,
+              prepared_from: Path | None = None) -> None:
         fp = cache.meta.get("scene_fingerprint")
         if fp != store.fingerprint:
             raise InputError(where, f"belongs to another scene (fingerprint {fp}, scene {store.path} has "
@@ -191,14 +197,18 @@ class QueryEngine:
         self.observed = OBSERVED_WEIGHT if observed is None else float(observed)
         if not 0.0 <= self.observed <= 1.0:
             raise OvafError(f"observation weight must be in 0..1, got {observed}")
-        if self.observed <= 0:  # the field alone: the observation heads are not smoothed only to be dropped
-            cache = FeatureCache({h: hf for h, hf in cache.heads.items() if not h.startswith(OBSERVED_PREFIX)},
-                                 dict(cache.meta))
-        if self.smoothing > 0:
-            seg = ensure_segments(store)
-            cache = FeatureCache({h: HeadFeatures(hf.basis, smooth_coefficients(hf.coef, seg, self.smoothing))
-                                  for h, hf in cache.heads.items()}, dict(cache.meta))
-        cache, self._column_weights = _with_observations(cache, self.observed)
+        ready = self._prepared(store, cache, prepared_from) if prepared_from is not None else None
+        if ready is not None:
+            cache, self._column_weights = ready
+        else:
+            if self.observed <= 0:  # the field alone: the observation heads are not smoothed only to be dropped
+                cache = FeatureCache({h: hf for h, hf in cache.heads.items() if not h.startswith(OBSERVED_PREFIX)},
+                                     dict(cache.meta))
+            if self.smoothing > 0:
+                seg = ensure_segments(store)
+                cache = FeatureCache({h: HeadFeatures(hf.basis, smooth_coefficients(hf.coef, seg, self.smoothing))
+                                      for h, hf in cache.heads.items()}, dict(cache.meta))
+            cache, self._column_weights = _with_observations(cache, self.observed)
         self.store, self.cache = store, cache
         self.cloud = cloud
         self.threshold_config = threshold_config or ThresholdConfig()
@@ -231,6 +241,24 @@ class QueryEngine:
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
+
+    def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
+        """(mapped prepared cache, column weights), built first when missing or stale; None when the folder
+        cannot hold it (the blending then happens in memory)."""
+        path = prepared.prepared_path_for(fpath)
+        key = prepared.prepared_key(fpath, self.smoothing, self.observed > 0)
+        got = prepared.open_prepared(path, key)
+        if got is None:
+            try:
+                seg = ensure_segments(store) if self.smoothing > 0 else None
+                prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key)
+            except OSError:
+                return None
+            got = prepared.open_prepared(path, key)
+        if got is None:
+            return None
+        pcache, blocks = got
+        return pcache, prepared.column_weights(blocks, self.observed)
 
     # --- scoring -------------------------------------------------------------------------------
     def _encode(self, texts: list[str]) -> dict[str, np.ndarray]:

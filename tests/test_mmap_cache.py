@@ -1,0 +1,90 @@
+"""Memory-mapped feature caches: the prepared (segment-blended, observation-joined) cache in a file answers
+exactly as the cache read and blended in memory, and is mapped, reused and rebuilt when stale."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from ovaf_app.errors import InputError
+from ovaf_app.field.features import FeatureCache, features_path_for, map_safetensors
+from ovaf_app.field.io import save_header_only_field
+from ovaf_app.query import prepared
+from ovaf_app.query.engine import QueryEngine
+
+TEXTS = ["open the fridge", "press the light switch"]
+
+
+@pytest.fixture(scope="module")
+def scene_field(tmp_path_factory, one_torch_thread):
+    from ovaf_app.perception.text import TextEncoder
+    from ovaf_app.query.bench import _build
+
+    tmp = tmp_path_factory.mktemp("mmap")
+    store, cache = _build(30_000, tmp, TextEncoder.load(None))  # structured cache with observation heads
+    field = tmp / "bench.ovaf"
+    save_header_only_field(field, cache.meta)
+    cache.save(features_path_for(field))
+    return store, field
+
+
+def _mapped_files(t: torch.Tensor) -> set[str]:
+    """Files whose mapping in this process holds the tensor's first byte."""
+    addr, out = t.data_ptr(), set()
+    with open("/proc/self/maps") as fh:
+        for line in fh:
+            f = line.split()
+            lo, hi = (int(x, 16) for x in f[0].split("-"))
+            if lo <= addr < hi and len(f) >= 6:
+                out.add(f[5])
+    return out
+
+
+def test_mapped_engine_answers_as_loaded(scene_field):
+    store, field = scene_field
+    ram = QueryEngine(store, field, mmap=False)
+    mapped = QueryEngine(store, field, mmap=True)
+    ppath = prepared.prepared_path_for(features_path_for(field))
+    assert ppath.is_file()
+    for h, hf in mapped.cache.heads.items():
+        assert str(ppath) in _mapped_files(hf.coef), h  # the coefficients are the file's pages, not a copy
+        assert torch.equal(hf.coef, ram.cache.heads[h].coef) and torch.equal(hf.basis, ram.cache.heads[h].basis)
+    assert mapped._column_weights.keys() == ram._column_weights.keys()
+    for a, b in zip(ram.run(TEXTS), mapped.run(TEXTS)):
+        assert np.array_equal(a.scores, b.scores) and np.array_equal(a.selected, b.selected)
+        assert [r.point_indices.tolist() for r in a.regions] == [r.point_indices.tolist() for r in b.regions]
+    # Other engine options are blended in memory or prepared for their own key, with the same answers.
+    for kw in ({"smoothing": 0.0}, {"observed": 0.0}, {"observed": 0.3}):
+        x, y = QueryEngine(store, field, mmap=False, **kw).run(TEXTS[:1]), QueryEngine(store, field, mmap=True, **kw).run(TEXTS[:1])
+        assert np.array_equal(x[0].scores, y[0].scores), kw
+
+
+def test_prepared_file_is_reused_and_rebuilt_when_stale(scene_field):
+    store, field = scene_field
+    fpath = features_path_for(field)
+    ppath = prepared.prepared_path_for(fpath)
+    QueryEngine(store, field, mmap=True)
+    t0 = ppath.stat().st_mtime_ns
+    QueryEngine(store, field, mmap=True)
+    assert ppath.stat().st_mtime_ns == t0  # reused
+    st = fpath.stat()
+    os.utime(fpath, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a retrained cache: the key changes
+    QueryEngine(store, field, mmap=True)
+    assert ppath.stat().st_mtime_ns != t0
+
+
+def test_mapped_cache_equals_loaded_and_bad_files_are_refused(scene_field, tmp_path):
+    _, field = scene_field
+    fpath = features_path_for(field)
+    a, b = FeatureCache.load(fpath), FeatureCache.load(fpath, mmap=True)
+    assert a.meta == b.meta and a.heads.keys() == b.heads.keys()
+    assert all(torch.equal(a.heads[h].coef, b.heads[h].coef) for h in a.heads)
+    bad = tmp_path / "bad.features.safetensors"
+    bad.write_bytes(fpath.read_bytes()[: fpath.stat().st_size // 2])  # truncated
+    with pytest.raises(InputError, match="bad.features.safetensors"):
+        map_safetensors(bad)
+    bad.write_bytes(b"\xff" * 64)
+    with pytest.raises(InputError):
+        FeatureCache.load(bad, mmap=True)
