@@ -14,6 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="perception config (JSON or TOML)")
     p.add_argument("--noise", type=float, default=None,
                    help="simulated-perception noise scale of the annotations labeller (0 clean, 1 default, 2 harsh)")
+    p.add_argument("--keyframes", choices=("auto", "all"), default=None,
+                   help="label every frame, or only those that add views (default: the config's, else all)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of frames, detections, labels")
     p.add_argument("--force", action="store_true", help="recompute even when cached; replace an existing --rerun file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
         check_writable(args.rerun, args.force)  # before any labelling
     ls = ensure_labels(store, labeler=args.labeler, config=config, noise=args.noise, progress=not args.quiet,
-                       rerun_path=args.rerun, force=args.force)
+                       rerun_path=args.rerun, force=args.force, keyframes=args.keyframes)
     frames = len({d["frame"] for d in ls.detections})
     objects = Counter(d["object"] for d in ls.detections)
     n_aff = len(ls.aff_texts) - 1
@@ -43,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
     print("  objects: " + ", ".join(f"{o} x{n}" for o, n in objects.most_common(12))
           + (" ..." if len(objects) > 12 else ""))
     print(f"  encoders: text {ls.meta.get('text_encoder')}, visual {ls.meta.get('visual_encoder')}")
+    kf = ls.meta.get("keyframes") or {}
+    if kf.get("mode") == "auto":
+        print(f"  keyframes: {len(kf.get('frames', []))} of {kf.get('candidates')} frames labelled")
     halo = ls.meta.get("halo")
     if halo:
         print(f"  halo: {halo['dropped']:,} of {halo['region_samples']:,} region samples dropped (on segments their "

@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing field file")
     p.add_argument("--labeler", default="auto", choices=("auto", "annotations", "models"),
                    help="where labels come from (default: annotations when the scene has ground truth)")
+    p.add_argument("--keyframes", choices=("auto", "all"), default=None,
+                   help="label every frame, or only those that add views (default: the config's, else all)")
     p.add_argument("--max-steps", type=int, help="override the number of training steps")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         from ..perception.pipeline import ensure_labels
     except ImportError:
         raise OvafError("the perception stage (ovaf_app.perception.pipeline) is not available in this build") from None
-    labels = ensure_labels(store, labeler=args.labeler, progress=not args.quiet)
+    labels = ensure_labels(store, labeler=args.labeler, progress=not args.quiet, keyframes=args.keyframes)
     hint = busy_machine_hint()
     if hint and not args.quiet:
         print(hint, file=sys.stderr)

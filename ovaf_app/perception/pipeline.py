@@ -9,6 +9,8 @@ Config dict (from `label --config FILE`, JSON or TOML) keys used here:
   knowledge      user knowledge JSON merged over ovaf_app/data/affordances.json
   build          BuildConfig overrides (tau, tau_mode, t, s, background_weight, target_points, halo_share, ...)
   stride, max_frames   which frames are labelled (default every frame)
+  keyframes      "all" (default) or "auto": of those, only the frames that add views (perception/keyframes.py);
+                 the `keyframes` table (views, min_new, ...) overrides its parameters
   annotations labeller: seed, noise, noise_params, gt_source, clip; models labeller: see perception.models.
 """
 from __future__ import annotations
@@ -31,7 +33,7 @@ from .text import TextEncoder, resolve_identity
 
 LABELERS = ("auto", "annotations", "models")
 FORMAT_VERSION = 4  # bump when the labelling code changes its output (3: texts embedded one at a time; 4: halo)
-UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise")  # hashed elsewhere, or output-neutral
+UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise", "keyframes")  # hashed elsewhere, or output-neutral
 
 
 def resolve_labeler_name(store: SceneStore, labeler: str) -> str:
@@ -63,6 +65,21 @@ def load_config(path: str | Path | None) -> dict[str, Any]:
     return dict(data["perception"] if isinstance(data.get("perception"), dict) else data)
 
 
+def _keyframe_options(cfg: dict[str, Any], keyframes: str | None):
+    """(mode, KeyframeConfig) from the argument or the config's "keyframes" (a mode, or a table of parameters)."""
+    from .keyframes import MODES, KeyframeConfig
+
+    raw = cfg.get("keyframes")
+    params = dict(raw) if isinstance(raw, dict) else {}
+    mode = keyframes or (params.pop("mode", "auto") if isinstance(raw, dict) else raw) or "all"
+    if mode not in MODES:
+        raise OvafError(f"keyframes must be one of {', '.join(MODES)} (got {mode!r})")
+    try:
+        return mode, KeyframeConfig(**params)
+    except TypeError:
+        raise OvafError(f"config: unknown keyframes parameters {sorted(params)}") from None
+
+
 def config_hash(parts: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -90,8 +107,12 @@ def cache_path(store: SceneStore, h: str) -> Path:
 
 
 def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None = None, noise: float | None = None,
-                  progress: bool = True, rerun_path: str | None = None, force: bool = False) -> LabelSet:
+                  progress: bool = True, rerun_path: str | None = None, force: bool = False,
+                  keyframes: str | None = None) -> LabelSet:
     """The scene's LabelSet: loaded from the cache when its key matches, else computed and cached.
+
+    `keyframes` ("auto" | "all", default the config's "keyframes", else "all"): label every chosen frame, or
+    only the keyframes among them (recorded in the LabelSet's meta["keyframes"] and in the cache key).
 
     With `rerun_path` the labels are recomputed (the recording needs frames and detections) and the
     cache is refreshed. `force` recomputes too.
@@ -105,11 +126,14 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     stride, max_frames = int(cfg.get("stride", 1)), cfg.get("max_frames")
     if stride < 1 or (max_frames is not None and int(max_frames) < 1):
         raise OvafError("config: stride must be >= 1 and max_frames >= 1")
+    kf_mode, kf_cfg = _keyframe_options(cfg, keyframes)
     text_id = resolve_identity(cfg.get("text_encoder"))
     key = {"version": FORMAT_VERSION, "scene": store.fingerprint, "labeler": name, "build": vars(build_cfg),
            "text_encoder": list(text_id), "stride": stride, "max_frames": max_frames,
            "config": {k: v for k, v in cfg.items() if k not in UNHASHED},
            "knowledge": Knowledge.load(cfg.get("knowledge")).digest}
+    if kf_mode != "all":  # "all" keeps the key (and so the caches) of labels made before keyframes existed
+        key["keyframes"] = {"mode": kf_mode, **kf_cfg.to_dict()}
     if build_cfg.halo_share > 0:
         from ..scene.segments import SegmentConfig
 
@@ -132,10 +156,17 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     else:
         text = TextEncoder.load(cfg.get("text_encoder"))
         lab = make_labeler(store, name, cfg, noise, text)
-    n = len(range(0, len(store), stride))
-    n = min(n, int(max_frames)) if max_frames else n
+    positions = list(range(0, len(store), stride))[: int(max_frames) if max_frames else None]
+    kf_record: dict[str, Any] = {"mode": kf_mode, "candidates": len(positions)}
+    if kf_mode == "auto":
+        from .keyframes import select_keyframes
+
+        positions = select_keyframes(store, positions, kf_cfg)
+        kf_record.update(params=kf_cfg.to_dict(), frames=[int(store.frame_records[i]["id"]) for i in positions])
+    n = len(positions)
     meta = {"text_encoder": text.name, "visual_encoder": lab.visual_encoder, "labeler": name, "config_hash": h,
-            "scene_fingerprint": store.fingerprint, "frames": n, "labeler_config": lab.config()}
+            "scene_fingerprint": store.fingerprint, "frames": n, "labeler_config": lab.config(),
+            "keyframes": kf_record}
     rec = bar = None
     if rerun_path:
         from .rerun_log import RerunLogger
@@ -154,8 +185,7 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
 
     t0 = time.perf_counter()
     try:
-        ls = build_labelset(store.iter_frames(stride=stride, max_frames=max_frames), lab, text, n, build_cfg, meta,
-                            on_frame)
+        ls = build_labelset((store.load_frame(i) for i in positions), lab, text, n, build_cfg, meta, on_frame)
         ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned)
         ls.meta["seconds"] = round(time.perf_counter() - t0, 3)
         if rec is not None:
