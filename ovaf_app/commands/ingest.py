@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("src", nargs="?", help="capture file or folder")
     p.add_argument("--out", required=True, help="scene folder to write")
     p.add_argument("--format", choices=FORMATS, default="auto")
-    p.add_argument("--synthetic", choices=("kitchen", "lab"), help="generate a synthetic sample scene instead")
+    p.add_argument("--synthetic", choices=("kitchen", "lab", "floor"), help="generate a synthetic sample scene instead")
+    p.add_argument("--rooms", type=int, default=2, help="rooms of a synthetic floor (default 2)")
     p.add_argument("--seed", type=int, default=0, help="layout seed of the synthetic scene")
     p.add_argument("--voxel", type=float, default=0.01, help="fusion voxel size in metres")
     p.add_argument("--stride", type=int, default=1, help="use every N-th frame")
@@ -42,7 +43,11 @@ def run(args: argparse.Namespace) -> int:
     from ..scene.fusion import FusionConfig
 
     fusion = FusionConfig(voxel=args.voxel, max_depth=args.max_depth, min_confidence=args.min_confidence)
-    if args.synthetic:
+    if args.synthetic == "floor":
+        from ..scene.synthetic.floor import generate_floor
+
+        generate_floor(out, rooms=args.rooms, seed=args.seed, fusion=fusion)
+    elif args.synthetic:
         from ..scene.synthetic import generate_scene
 
         generate_scene(args.synthetic, out, seed=args.seed, fusion=fusion)
