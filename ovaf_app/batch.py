@@ -177,7 +177,7 @@ def process_source(spec: dict[str, Any], out_dir: str, opts_dict: dict[str, Any]
     env = {**os.environ, **opts.env, "PYTHONPATH": os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     entry: dict[str, Any] = {"source": spec["source"], "name": spec["name"], "status": "ok", "error": None,
-                             "stages": {}, "seconds": {}, "peak_rss_mb": 0.0}
+                             "stages": {}, "seconds": {}, "peak_rss_mb": 0.0, "stage_peak_rss_mb": {}}
     cmds = _stage_commands(spec, work, opts)
     scene, fieldp, ev = work / "scene", work / "field.ovaf", work / "eval.json"
     with open(work / "log.txt", "a", encoding="utf-8") as log:
@@ -200,6 +200,7 @@ def process_source(spec: dict[str, Any], out_dir: str, opts_dict: dict[str, Any]
                 continue
             code, secs, rss, last = _run_logged(cmds[stage], log, env)
             entry["seconds"][stage] = round(secs, 2)
+            entry["stage_peak_rss_mb"][stage] = round(rss, 1)
             entry["peak_rss_mb"] = round(max(entry["peak_rss_mb"], rss), 1)
             if code != 0:
                 entry["stages"][stage] = "failed"

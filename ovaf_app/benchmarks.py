@@ -17,7 +17,13 @@ SECTIONS = {
     "query": "ovaf_app.query.bench",
     "render": "ovaf_app.render.bench",
     "gui": "ovaf_app.gui.bench",
+    "label_models": "ovaf_app.perception.models_bench",
+    "scale10m": "ovaf_app.query.bench_10m",
+    "floor": "ovaf_app.scene.floor_bench",
 }
+# Sections `bench` runs only when asked (`--scale`, or by name with `--only`): at full size they take tens of
+# minutes on a small machine (real-size labelling networks, a 10 M-point scene, floors of up to 8 rooms).
+SCALE_SECTIONS = ("label_models", "scale10m", "floor")
 
 
 def peak_rss_mb() -> float:

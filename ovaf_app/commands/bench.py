@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..benchmarks import SECTIONS
+from ..benchmarks import SCALE_SECTIONS, SECTIONS
 from ..errors import OvafError
 from ..io_utils import write_json
 
@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write the figures as one JSON object")
     p.add_argument("--only", action="append", choices=sorted(SECTIONS), help="run only these sections")
     p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repeats (smoke run)")
+    p.add_argument("--scale", action="store_true",
+                   help=f"also run the scale sections ({', '.join(SCALE_SECTIONS)}; tens of minutes)")
 
 
 def _settle() -> None:
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.json).parent if args.json else Path("out")  # plots land next to the JSON
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
-    for name in args.only or list(SECTIONS):
+    for name in args.only or [s for s in SECTIONS if args.scale or s not in SCALE_SECTIONS]:
         print(f"bench: {name} ...", file=sys.stderr, flush=True)
         results.update(_run_section(name, args.quick, out_dir))
     width = max(len(k) for k in results)
