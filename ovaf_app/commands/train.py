@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--labeler", default=None, choices=("auto", "annotations", "models"),
                    help="where labels come from (default: as the last `ovaf label` of the scene, with its --config "
                         "and --noise; else annotations when the scene has ground truth, models otherwise)")
+    p.add_argument("--keyframes", choices=("auto", "all"), default=None,
+                   help="label every frame, or only those that add views (default: as the last `ovaf label`, "
+                        "else the config's, else all)")
     p.add_argument("--max-steps", type=int, help="override the number of training steps")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -89,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     from ..perception.pipeline import ensure_labels, load_label_settings
 
     settings = load_label_settings(store) if args.labeler is None else {"labeler": args.labeler}
+    if args.keyframes is not None:
+        settings["keyframes"] = args.keyframes
     labels = ensure_labels(store, **{"labeler": "auto", **settings}, progress=not args.quiet)
     hint = busy_machine_hint()
     if hint and not args.quiet:
