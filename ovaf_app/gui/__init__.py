@@ -1,2 +1,3 @@
-"""The Open3D app: a window with the scene, an instruction box and the answer (app.py); settings state
-(settings.py), the scene/field/query model (model.py) and the background worker (worker.py) kept apart."""
+"""The Open3D app (app.py: run_gui), split by job: window and panels (window.py), the 3D view (view3d.py),
+the controller (controller.py), the automation harness (automation.py) and display probing (screen.py);
+settings state (settings.py), the scene/field/query model (model.py) and the background worker (worker.py)."""

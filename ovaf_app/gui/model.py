@@ -83,6 +83,19 @@ class SessionModel:
         d, i = self._tree.query(np.asarray(xyz, np.float64).reshape(3))
         return int(i), float(d)
 
+    @staticmethod
+    def gt_part(store: SceneStore, index: int) -> int | None:
+        """Ground-truth part id at a point (for reports), when the scene has ground truth."""
+        try:
+            return int(store.gt_part_ids()[index]) if store.has_ground_truth else None
+        except OvafError:
+            return None
+
+    @staticmethod
+    def write_rerun(path: Path, store: SceneStore, results: list[QueryResult]) -> Path:
+        from ..render.rerun_log import write_recording
+        return write_recording(path, store, results, force=True)
+
     def describe(self, engine, index: int, k: int = 5) -> list[tuple[str, float]]:
         if engine is None:
             raise OvafError("no field loaded: Ctrl-click needs a field to describe points")

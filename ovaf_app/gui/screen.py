@@ -1,5 +1,6 @@
-"""What the X server shows of the window: grabbing its pixels, projecting world points onto them, and
-waiting until a change is on screen (the scene's first frame, a highlighted answer).
+"""Display probing: whether an X window can open, what the X server shows of the window (grabbing its
+pixels, projecting world points onto them), and waiting until a change is on screen (the scene's first
+frame, a highlighted answer).
 
 "Drawn" means seen in the X server's framebuffer (what a screenshot or a person sees), not merely
 submitted to the renderer: on a software GL driver the first frame with a large cloud can take seconds.
@@ -57,6 +58,24 @@ def grab_window(window) -> np.ndarray | None:
     if x1 <= x0 or y1 <= y0:
         return None
     return np.asarray(shot.convert("RGB").crop((x0, y0, x1, y1)))
+
+
+def capture(app, window, widget3d, done: Callable[[np.ndarray, dict], None]) -> None:
+    """`done(image, camera)` on the GUI thread: the window's pixels from the X server (else the 3D view alone,
+    rendered offscreen) and the 3D view's camera: OpenGL `view` and `projection` matrices and the
+    `viewport` [x, y, width, height] of the 3D view in that image."""
+    view, proj = camera_matrices(widget3d)
+    wf = widget3d.frame
+    camera = {"view": view.tolist(), "projection": proj.tolist()}
+    img = grab_window(window)
+    if img is None:  # no X grab available: the 3D view alone
+        camera["viewport"] = [0, 0, wf.width, wf.height]
+        widget3d.scene.scene.render_to_image(
+            lambda im: app.post_to_main_thread(window, lambda: done(np.asarray(im), camera)))
+        return
+    of = window.os_frame
+    camera["viewport"] = [wf.x + min(of.x, 0), wf.y + min(of.y, 0), wf.width, wf.height]
+    done(img, camera)
 
 
 def camera_matrices(widget3d) -> tuple[np.ndarray, np.ndarray]:
@@ -142,3 +161,25 @@ def shows_colours(expected: np.ndarray) -> Callable[[np.ndarray], bool]:
 def shows_highlight(need: int) -> Callable[[np.ndarray], bool]:
     """A `shown` test: at least `need` sample pixels show the highlight colour."""
     return lambda pixels: int(highlight_pixel_mask(pixels[None])[0].sum()) >= need
+
+
+def x_display_error() -> str | None:
+    """Why no X window can open (None when it can): DISPLAY unset or its server unreachable."""
+    display = os.environ.get("DISPLAY")
+    if not display:
+        return "no display (DISPLAY is not set)"
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("X11")
+    if name is None:
+        return None  # cannot check here; GLFW will report
+    x11 = ctypes.CDLL(name)
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    handle = x11.XOpenDisplay(display.encode())
+    if not handle:
+        return f"cannot open the X display {display!r}"
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    x11.XCloseDisplay(handle)
+    return None
