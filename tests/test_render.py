@@ -133,7 +133,8 @@ def test_broken_egl_gives_one_line_error(tabletop, tabletop_field, tmp_path, wit
 def test_cli_render_answers_a_query(tabletop, tabletop_field, tmp_path):
     out = tmp_path / "drawer.png"
     cmd = [sys.executable, "app.py", "render", str(tabletop.path), "--field", str(tabletop_field), "--text",
-           "open the drawer", "--out", str(out), "--width", "320", "--height", "240", "--rerun", str(tmp_path / "r.rrd")]
+           "open the drawer", "--out", str(out), "--width", "320", "--height", "240", "--rerun", str(tmp_path / "r.rrd"),
+           "--layout", "single"]  # the close-up alone (the default inset layout: test_render_context.py)
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     img = cv2.imread(str(out))

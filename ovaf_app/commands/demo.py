@@ -99,7 +99,8 @@ def _screenshots(store, scene_dir: Path, field: Path, results, shots_dir: Path) 
     shots = []
     try:
         for res in results:
-            shots.append(render_scene(store, shots_dir / f"{_slug(res.query)}.png", result=res))
+            shots.append(render_scene(store, shots_dir / f"{_slug(res.query)}.png", result=res, targets="gripper",
+                                      layout="inset"))
     except OvafError as exc:  # no usable EGL here: the rest of the demo still counts
         print(f"ovaf demo: screenshots skipped: {exc}", file=sys.stderr)
         return shots

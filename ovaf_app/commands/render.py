@@ -20,7 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="auto (frames the answer, from the side the cameras saw), front, top, or a frame name/id")
     p.add_argument("--color", choices=("highlight", "heatmap", "rgb"), default=None,
                    help="point colours (default: highlight with --text, else rgb)")
-    p.add_argument("--targets", choices=("arrows", "frames", "none"), default="arrows", help="grasp-target glyphs")
+    p.add_argument("--targets", choices=("gripper", "arrows", "frames", "none"), default="gripper",
+                   help="grasp-target glyphs (default: a two-finger gripper to scale)")
+    p.add_argument("--layout", choices=("inset", "single"), default="inset",
+                   help="inset (default): with --text and --view auto, the room's overview with the answer framed and "
+                        "labelled, and a close-up inset; single: the view alone")
     p.add_argument("--threshold", type=float, help="manual similarity threshold (default: histogram peak)")
     p.add_argument("--point-size", type=float, help="point size in pixels (default: from the image height)")
     p.add_argument("--no-legend", action="store_true", help="omit the legend")
@@ -76,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     timings: dict[str, float] = {}
     path = offscreen.render_scene(store, out, result, args.width, args.height, view=args.view,
                                   point_size=args.point_size, mode=args.color, targets=args.targets,
-                                  legend=not args.no_legend, force=args.force, timings=timings)
+                                  legend=not args.no_legend, force=args.force, timings=timings, layout=args.layout)
     print(f"wrote {path} ({args.width}x{args.height}, view {args.view}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
           f"(render {timings.get('render_ms', 0):.0f} ms)")
     if args.rerun or args.rerun_connect:

@@ -1,7 +1,8 @@
 """Bench figures of headless rendering: `render_ms_720p_200k` (goal <= 1500 ms on software EGL).
 
-A 200k-point tabletop scene with one highlighted part, rendered at 1280x720 with legend and PNG write,
-renderer warm (median of repeats); the first render, with the EGL probe and renderer creation, apart.
+A 200k-point tabletop scene with one highlighted part, rendered as `render` does by default (the overview with
+the close-up inset, labels and gripper glyphs: two renders of the uploaded cloud) at 1280x720 with legend and
+PNG write, renderer warm (median of repeats); the first render, with the EGL probe and renderer creation, apart.
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def run(quick: bool = False) -> dict:
         for i in range(repeats + 1):
             t = time.perf_counter()
             timings: dict[str, float] = {}
-            offscreen.render_scene(store, Path(tmp) / f"r{i}.png", result, 1280, 720, view="auto", timings=timings)
+            offscreen.render_scene(store, Path(tmp) / f"r{i}.png", result, 1280, 720, view="auto", timings=timings,
+                                   targets="gripper", layout="inset")
             times.append((time.perf_counter() - t) * 1e3)
             parts.append(timings)
     warm = times[1:]

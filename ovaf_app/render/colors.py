@@ -15,11 +15,17 @@ BACKGROUND_RGB = np.array([28, 30, 34], np.uint8)
 BACKGROUND_O3D = (0.185, 0.19, 0.2, 1.0)
 
 
+DIM_SATURATION = 0.45   # share of each point's own chroma kept around the highlight
+DIM_GAIN, DIM_OFFSET = 0.6, 40.0
+
+
 def dimmed(rgb: np.ndarray) -> np.ndarray:
-    """Greyscale, darkened copy: the context stays readable and can never look like the highlight."""
-    grey = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-    g = (70.0 + 0.5 * grey).clip(0, 255).astype(np.uint8)
-    return np.repeat(g[:, None], 3, axis=1)
+    """The scene's own colours, desaturated and darkened: the context stays recognisable, and no dimmed colour
+    can pass for the highlight (red minus blue stays below highlight_pixel_mask's 80: 0.6 * 0.45 * 255 = 69)."""
+    c = rgb.astype(np.float32)
+    grey = (c @ np.array([0.299, 0.587, 0.114], np.float32))[:, None]
+    out = DIM_OFFSET + DIM_GAIN * (grey + DIM_SATURATION * (c - grey))
+    return out.clip(0, 255).astype(np.uint8)
 
 
 def heatmap(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:

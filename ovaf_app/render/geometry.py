@@ -6,7 +6,7 @@ import numpy as np
 from ..query.result import GraspTarget, QueryResult
 from .colors import TARGET_RGB, srgb_to_linear
 
-TARGET_STYLES = ("arrows", "frames", "none")
+TARGET_STYLES = ("gripper", "arrows", "frames", "none")
 
 
 def cloud_geometry(xyz: np.ndarray, colors_u8: np.ndarray):
@@ -25,8 +25,9 @@ def glyph_length(result: QueryResult) -> float:
 
 
 def target_meshes(result: QueryResult | None, style: str = "arrows", max_targets: int = 5) -> list:
-    """Triangle meshes for the grasp targets of the best regions: an arrow along the approach direction
-    ending at the contact point, or a small coordinate frame at the gripper pose."""
+    """Geometry for the grasp targets of the best regions: a two-finger gripper to scale at the pose
+    (render/gripper.py; its outline, an Open3D LineSet), or triangle meshes: an arrow along the approach direction ending at the contact point, or a small
+    coordinate frame at the gripper pose."""
     import open3d as o3d
 
     if result is None or style == "none":
@@ -36,6 +37,14 @@ def target_meshes(result: QueryResult | None, style: str = "arrows", max_targets
     length = glyph_length(result)
     meshes = []
     for t in result.targets[:max_targets]:
+        if style == "gripper":  # the boxes' edges (a LineSet: draw it with the unlitLine shader)
+            from .gripper import gripper_edges
+
+            v, e = gripper_edges(t.width, _pose(t))
+            m = o3d.geometry.LineSet(o3d.utility.Vector3dVector(v), o3d.utility.Vector2iVector(e.astype(np.int32)))
+            m.paint_uniform_color(srgb_to_linear(TARGET_RGB).astype(np.float64))
+            meshes.append(m)
+            continue
         if style == "frames":
             m = o3d.geometry.TriangleMesh.create_coordinate_frame(size=length * 0.6)
             m.transform(_pose(t))

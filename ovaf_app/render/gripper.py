@@ -50,3 +50,14 @@ def gripper_mesh(width: float, pose: np.ndarray | None = None) -> tuple[np.ndarr
         pose = np.asarray(pose, np.float64)
         v = v @ pose[:3, :3].T + pose[:3, 3]
     return v, f
+
+
+_BOX_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]],
+                      np.int64)
+
+
+def gripper_edges(width: float, pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) and edges (E, 2) of the gripper's boxes (its outline), posed like gripper_mesh."""
+    v, _ = gripper_mesh(width, pose)
+    n = len(v) // 8
+    return v, np.concatenate([_BOX_EDGES + 8 * k for k in range(n)])

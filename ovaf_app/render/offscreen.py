@@ -165,34 +165,62 @@ def project_points(store: SceneStore, xyz: np.ndarray, result: QueryResult | Non
     return uv, z, cam.in_image(xyz)
 
 
+INSET_POINT_GROWTH = 0.7   # share of the inset's downscaling made up by larger points in the close-up
+
+
 def render_image(store: SceneStore, result: QueryResult | None = None, width: int = 1280, height: int = 720,
                  view: str = "auto", point_size: float | None = None, mode: str | None = None,
                  targets: str = "arrows", legend: bool = True, threshold: float | None = None,
-                 timings: dict[str, float] | None = None) -> tuple[np.ndarray, Camera]:
-    """Render to an RGB array (height, width, 3) uint8; also returns the camera used."""
+                 timings: dict[str, float] | None = None, layout: str = "single") -> tuple[np.ndarray, Camera]:
+    """Render to an RGB array (height, width, 3) uint8; also returns the camera used (the main picture's).
+
+    layout "inset" (with a result and view "auto"): the room's overview with the answer framed and labelled,
+    and the auto view's close-up as an inset (render/layout.py); "single": the view alone."""
+    from .layout import LAYOUTS, compose, draw_labels
+
     t0 = time.perf_counter()
     if width < 16 or height < 16 or width > 8192 or height > 8192:
         raise OvafError(f"image size {width}x{height}: width and height must be within 16..8192")
+    if layout not in LAYOUTS:
+        raise OvafError(f"layout {layout!r} not in {LAYOUTS}")
     mode = mode or ("highlight" if result is not None else "rgb")
     cloud = store.cloud()
     if result is not None and len(result.scores) != len(cloud):
         raise OvafError(f"query result has {len(result.scores)} scores but {store.path} has {len(cloud)} points")
+    inset = layout == "inset" and result is not None and view == "auto"
     cam = camera_for(store, result, width, height, view)
+    cams = [choose_camera(store, "front", width, height), cam] if inset else [cam]
     colours = point_colors(cloud.rgb, result, mode, threshold)
     renderer = _get_renderer(width, height)
     t1 = time.perf_counter()
     scene = renderer.scene
     scene.clear_geometry()
     scene.set_background(list(BACKGROUND_O3D))
-    scene.add_geometry("cloud", cloud_geometry(cloud.xyz, colours),
-                       material(point_size=point_size or default_point_size(height)))
+    size = point_size or default_point_size(height)
+    scene.add_geometry("cloud", cloud_geometry(cloud.xyz, colours), material(point_size=size))
+    glyph = material()
+    if targets == "gripper":  # an outline: the gripper straddles the part it grasps and must not hide it
+        glyph = material("unlitLine")
+        glyph.line_width = max(1.5, 2.0 * height / 720)
     for i, mesh in enumerate(target_meshes(result, targets)):
-        scene.add_geometry(f"target{i}", mesh, material())
-    renderer.setup_camera(cam.K, cam.extrinsic, width, height)
+        scene.add_geometry(f"target{i}", mesh, glyph)
     t2 = time.perf_counter()
-    img = np.array(renderer.render_to_image(), dtype=np.uint8)[..., :3]
+    imgs = []
+    for k, c in enumerate(cams):
+        if k == 1:  # the close-up is shown at INSET_SCALE: thicker points keep its surfaces closed
+            from .layout import INSET_SCALE
+
+            scene.modify_geometry_material("cloud", material(point_size=size / INSET_SCALE * INSET_POINT_GROWTH))
+        renderer.setup_camera(c.K, c.extrinsic, width, height)
+        imgs.append(np.array(renderer.render_to_image(), dtype=np.uint8)[..., :3])
     scene.clear_geometry()  # release the cloud's GPU buffers between renders
     t3 = time.perf_counter()
+    if inset:
+        img, cam = compose(imgs[0], cams[0], imgs[1], cams[1], result), cams[0]
+    else:
+        img = imgs[0]
+        if result is not None and layout == "inset":  # a fixed view: its regions labelled, no inset
+            draw_labels(img, cam, result)
     if legend:
         lo_hi = (float(np.percentile(result.scores, 2)), float(np.max(result.scores))) if result is not None and len(result.scores) else None
         draw_legend(img, legend_lines(result, len(cloud), store.name, mode, threshold), mode, lo_hi)
@@ -216,8 +244,9 @@ def write_png(path: str | Path, img: np.ndarray, force: bool = True) -> Path:
 def render_scene(store: SceneStore, out_png: str | Path, result: QueryResult | None = None, width: int = 1280,
                  height: int = 720, view: str = "auto", point_size: float | None = None, mode: str | None = None,
                  targets: str = "arrows", legend: bool = True, threshold: float | None = None,
-                 force: bool = True, timings: dict[str, float] | None = None) -> Path:
+                 force: bool = True, timings: dict[str, float] | None = None, layout: str = "single") -> Path:
     """Render the scene (highlight, grasp targets and legend when `result` is given) to `out_png`."""
     out = check_writable(out_png, force)
-    img, _ = render_image(store, result, width, height, view, point_size, mode, targets, legend, threshold, timings)
+    img, _ = render_image(store, result, width, height, view, point_size, mode, targets, legend, threshold, timings,
+                          layout)
     return write_png(out, img, force=True)

@@ -92,7 +92,8 @@ def render_pictures(store: SceneStore, results: list[QueryResult]) -> tuple[np.n
     w, h = PICTURE_SIZE
     try:
         overview = render_image(store, None, w, h, view="auto")[0]
-        return overview, [render_image(store, r, w, h, view="auto")[0] for r in results], None
+        return overview, [render_image(store, r, w, h, view="auto", targets="gripper", layout="inset")[0]
+                          for r in results], None
     except OvafError as exc:
         return None, [None] * len(results), str(exc)
 
