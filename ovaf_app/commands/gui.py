@@ -59,8 +59,6 @@ def validate(args: argparse.Namespace) -> None:
         raise OvafError(f"--timeout must be > 0 seconds, got {args.timeout}")
     if args.query is not None and args.scene is not None and not args.field:
         raise OvafError("--query needs --field (the trained field that answers it)")
-    if args.field and args.scene is None:
-        raise OvafError("--field needs SCENE (the scene the field was trained on)")
     outs = [Path(p) for p in (args.screenshot, args.report, args.rerun) if p]
     if args.export:
         outs += [Path(args.export) / name for name in ("region.ply", "targets.json", "screenshot.png")]
@@ -68,8 +66,6 @@ def validate(args: argparse.Namespace) -> None:
         raise OvafError("two outputs would write the same file; give distinct paths")
     for out in outs:
         check_writable(out, args.force)
-    if args.screenshot and Path(args.screenshot).suffix.lower() != ".png":
-        raise OvafError(f"{args.screenshot}: --screenshot must be a .png file")
     if args.scene is None:
         return
     from ..field.features import FeatureCache
