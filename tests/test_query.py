@@ -333,6 +333,14 @@ def test_exports_round_trip_and_refuse_overwrite(tmp_path, oracle, engine):
 
     mask = export.write_scenefun3d_mask(tmp_path / "m.txt", res[0])
     assert [int(x) for x in mask.read_text().split()] == res[0].selected.tolist()
+    # A selection of several regions: the mask is the whole selection, `region=k` that region alone.
+    low = float(np.quantile(res[0].scores[np.isfinite(res[0].scores)], 0.7))
+    several = engine.run(["pull the handle of the refrigerator"], threshold=low)[0]
+    assert len(several.regions) > 1
+    m_all = export.write_scenefun3d_mask(tmp_path / "m-all.txt", several)
+    assert [int(x) for x in m_all.read_text().split()] == several.selected.tolist()
+    m_one = export.write_scenefun3d_mask(tmp_path / "m-one.txt", several, region=1)
+    assert [int(x) for x in m_one.read_text().split()] == several.regions[1].point_indices.tolist()
 
     tj = json.loads(export.write_targets_json(tmp_path / "t.json", res, store).read_text())
     assert "axis_convention" in tj and tj["scene_fingerprint"] == store.fingerprint
