@@ -29,7 +29,7 @@ def test_ontology_expands_category_rules_into_300_plus_lvis_style_objects(kn):
             assert p["affordance"] in affordances, (name, part)
             assert name.replace("_", " ") in p["description"] and "{" not in p["description"]
     food = objects["plastic_food_container"]
-    assert food["category"] == "containers" and "food container" in food["synonyms"]
+    assert food["category"] == "containers" and "food container" in food["synonyms"] and food["source"] == "ontology"
     assert food["parts"]["lid"]["affordance"] == "open" and food["confusable"]
     # The merged knowledge holds at least 300 object categories, every one valid (Knowledge validates).
     assert len(kn.objects) >= 300 and len(set(kn.objects)) == len(kn.objects)
@@ -86,3 +86,12 @@ def test_model_labeller_default_vocabulary_is_the_ontology():
     assert len(k.objects) >= 300 and "plastic_food_container" in k.objects and "refrigerator" in k.objects
     assert k.key("television") == "tv"
     assert {s.part for s in k.parts("plastic_food_container")} == {"body", "lid"}
+
+
+def test_region_naming_vocabulary_leaves_out_rule_made_entries(kn):
+    from ovaf_app.query.vocab import _knowledge_entries
+
+    texts = {d for _, d, _ in _knowledge_entries(kn)}
+    assert kn.describe("refrigerator", "handle")[1] in texts and kn.describe("wardrobe", "door")[1] in texts
+    assert kn.describe("plastic_food_container", "body")[1] not in texts
+    assert len(texts) < 400

@@ -4,7 +4,7 @@
 (containers, appliances, furniture, tools, fixtures, electronics, textiles, food ...). A category gives every
 member the same parts, each with an affordance and a description template in which "{object}" is the member's
 display name; a member is a name or [name, [synonyms]]. `expand` turns that into entries of the knowledge
-schema (phrase, synonyms, attributes, confusable, size, parts, category).
+schema (phrase, synonyms, attributes, confusable, size, parts, category, "source": "ontology").
 
 `combine(hand, ontology)` lays the hand-written entries of `ovaf_app/data/affordances.json` over them: a
 hand-written object replaces the ontology member of the same name, or of a name that either lists as a
@@ -73,7 +73,7 @@ def expand(ontology: dict[str, Any]) -> dict[str, dict[str, Any]]:
             near = [names[j] for j in range(max(0, i - NEIGHBOURS // 2), min(len(names), i + NEIGHBOURS // 2 + 1)) if j != i]
             objects[name] = {"phrase": _article(words), "synonyms": syn, "attributes": list(cat.get("attributes", [])),
                              "confusable": near, "size": str(cat.get("size", "medium")), "parts": parts,
-                             "category": cname}
+                             "category": cname, "source": "ontology"}
     return objects
 
 

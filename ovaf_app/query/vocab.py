@@ -58,9 +58,13 @@ def load_knowledge() -> Any:
 
 
 def _knowledge_entries(k: Any) -> list[tuple[str, str, str]]:
-    """(affordance, description, SceneFun3D label) of every (object, part) in the knowledge."""
+    """(affordance, description, SceneFun3D label) of every (object, part) in the knowledge, less the
+    ontology's rule-made entries (perception/ontology.py: ~2,000 more texts to embed when an engine loads)."""
     out = []
+    specs = getattr(k, "data", {}).get("objects", {})
     for obj in k.objects:
+        if isinstance(specs.get(obj), dict) and specs[obj].get("source") == "ontology":
+            continue
         for part in k.parts(obj):
             info = k.part_info(obj, part)
             out.append((info.affordance, info.description, info.scenefun3d or k.scenefun3d_label(info.affordance)))
