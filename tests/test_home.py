@@ -69,3 +69,5 @@ def test_origin_offset_moves_the_whole_room():
         assert np.allclose(ob.centre - oa.centre, [10.0, -2.0, 0.0])
     assert np.allclose(b.views[0].position - a.views[0].position, [10.0, -2.0, 0.0])
     assert np.allclose(b.light - a.light, [10.0, -2.0, 0.0])
+    k0, k1 = build_layout("kitchen", 0), build_layout("kitchen", 0, origin=(0.0, 5.0, 0.0))
+    assert np.allclose(k1.objects[3].centre - k0.objects[3].centre, [0.0, 5.0, 0.0])

@@ -13,7 +13,7 @@ import numpy as np
 from . import home_inventory as hi
 from . import inventory as inv
 from .inventory import Piece, SceneObject, mat
-from .layout import Layout, _on_wall, _pick, _room, _view
+from .layout import Layout, _on_wall, _pick, _room, _view, shifted
 from .parts import box_between
 
 SIZE = (7.4, 4.2, 2.6)
@@ -108,12 +108,3 @@ def home(seed: int, origin=(0.0, 0.0, 0.0)) -> Layout:
              _view((6.6, 1.6, 1.45), (px, bsy, 1.2))]
     layout = Layout("home", seed, size, objs, views, np.array([4.6, D / 2, H - 0.05]))
     return shifted(layout, origin)
-
-
-def shifted(layout: Layout, origin) -> Layout:
-    """The layout moved by `origin` (metres): objects, camera waypoints and the light."""
-    t = np.asarray(origin, np.float64)
-    if not t.any():
-        return layout
-    return Layout(layout.kind, layout.seed, layout.size, [o.placed(t) for o in layout.objects],
-                  [_view(v.position + t, v.target + t) for v in layout.views], layout.light + t)

@@ -284,14 +284,23 @@ def lab(seed: int) -> Layout:
     return Layout("lab", seed, size, objs, views, np.array([W / 2, D / 2, H - 0.05]))
 
 
-def build_layout(kind: str, seed: int = 0) -> Layout:
-    """The seeded layout of a sample scene kind."""
+def shifted(layout: Layout, origin) -> Layout:
+    """The layout moved by `origin` (metres): objects, camera waypoints and the light."""
+    t = np.asarray(origin, np.float64)
+    if not t.any():
+        return layout
+    return Layout(layout.kind, layout.seed, layout.size, [o.placed(t) for o in layout.objects],
+                  [_view(v.position + t, v.target + t) for v in layout.views], layout.light + t)
+
+
+def build_layout(kind: str, seed: int = 0, origin=(0.0, 0.0, 0.0)) -> Layout:
+    """The seeded layout of a sample scene kind, moved by `origin` (metres; rooms of one multi-room world)."""
     if kind == "kitchen":
-        return kitchen(seed)
+        return shifted(kitchen(seed), origin)
     if kind == "lab":
-        return lab(seed)
+        return shifted(lab(seed), origin)
     if kind == "home":
         from .home import home
 
-        return home(seed)
+        return home(seed, origin)
     raise ValueError(f"unknown synthetic scene kind {kind!r} (choose from {', '.join(KINDS)})")
