@@ -30,7 +30,9 @@ demo: setup
 
 # Tests run in a random order (pytest-randomly); the seed is printed so a failure can be replayed with
 # `make test SEED=N`.
-SEED ?= $(shell od -An -N2 -tu2 /dev/urandom | tr -d ' ')
+ifndef SEED
+SEED := $(shell od -An -N2 -tu2 /dev/urandom | tr -d ' ')
+endif
 
 test: setup
 	@echo "test order: --randomly-seed=$(SEED) (replay: make test SEED=$(SEED))"
