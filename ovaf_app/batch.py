@@ -1,4 +1,5 @@
-"""Many captures in one run: each source -> DIR/NAME/{scene/, field.ovaf, eval.json, log.txt}, then a summary.
+"""Many captures in one run: each source -> DIR/NAME/{scene/, field.ovaf, eval.json, log.txt, status.json}, then
+a summary (status.json: the source's summary entry, whose stage times a rerun that skips the stage keeps).
 
 A source is a capture path (any format `ovaf ingest` reads) or `synthetic:FAMILY:SEED` (FAMILY: a synthetic
 family, or `floor` with an optional `:ROOMS`, e.g. `synthetic:floor:0:4`). Every stage is one `ovaf` command
@@ -111,6 +112,17 @@ def _stage_commands(spec: dict[str, Any], work: Path, opts: BatchOptions) -> dic
     return {"ingest": ingest, "train": train, "eval": ev}
 
 
+def _die_with_parent() -> None:
+    """(in the child, Linux) end with SIGTERM when the batch process that started it dies."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _run_logged(cmd: list[str], log, env: dict[str, str]) -> tuple[int, float, float, str]:
     """(exit code, seconds, peak RSS MB, last stderr line) of one stage; its output appended to `log`."""
     import subprocess
@@ -118,7 +130,8 @@ def _run_logged(cmd: list[str], log, env: dict[str, str]) -> tuple[int, float, f
     log.write(f"$ {' '.join(cmd)}\n")
     log.flush()
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.PIPE, text=True, env=env, cwd=str(ROOT))
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.PIPE, text=True, env=env, cwd=str(ROOT),
+                            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
     err_lines = []
     for line in proc.stderr:  # stderr goes to the log too, keeping its lines for the error message
         log.write(line)
@@ -178,6 +191,7 @@ def process_source(spec: dict[str, Any], out_dir: str, opts_dict: dict[str, Any]
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     entry: dict[str, Any] = {"source": spec["source"], "name": spec["name"], "status": "ok", "error": None,
                              "stages": {}, "seconds": {}, "peak_rss_mb": 0.0, "stage_peak_rss_mb": {}}
+    earlier = _read_status(work)
     cmds = _stage_commands(spec, work, opts)
     scene, fieldp, ev = work / "scene", work / "field.ovaf", work / "eval.json"
     with open(work / "log.txt", "a", encoding="utf-8") as log:
@@ -196,6 +210,10 @@ def process_source(spec: dict[str, Any], out_dir: str, opts_dict: dict[str, Any]
                 done = ev.is_file() and fieldp.is_file() and ev.stat().st_mtime_ns >= fieldp.stat().st_mtime_ns
             if done:
                 entry["stages"][stage] = "skipped"
+                for k in ("seconds", "stage_peak_rss_mb"):  # the figures of the run that did the stage
+                    if stage in earlier.get(k, {}):
+                        entry[k][stage] = earlier[k][stage]
+                entry["peak_rss_mb"] = max(entry["peak_rss_mb"], entry["stage_peak_rss_mb"].get(stage, 0.0))
                 log.write(f"[{stage}: already done, skipped]\n")
                 continue
             code, secs, rss, last = _run_logged(cmds[stage], log, env)
@@ -209,7 +227,18 @@ def process_source(spec: dict[str, Any], out_dir: str, opts_dict: dict[str, Any]
             entry["stages"][stage] = "done"
     if entry["status"] == "ok":
         entry.update(_figures(work))
+    from .io_utils import write_json
+
+    write_json(work / "status.json", entry)
     return entry
+
+
+def _read_status(work: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((work / "status.json").read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
 
 
 def _failed(spec: dict[str, Any], exc: BaseException) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from ovaf_app.batch import parse_source, plan_sources
 from ovaf_app.errors import OvafError
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = {"OVAF_SYNTHETIC_FRAMES": "6", "OVAF_SYNTHETIC_WIDTH": "160"}
+TINY = {"OVAF_SYNTHETIC_FRAMES": "5", "OVAF_SYNTHETIC_WIDTH": "128"}
 
 
 def batch(*args, tmp_path: Path, timeout: int = 900) -> subprocess.CompletedProcess:
@@ -34,6 +34,7 @@ def test_sources_are_parsed_and_named_uniquely(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # a dozen child processes: minutes on a busy 2-core machine
 def test_batch_local_then_rerun_then_ray(tmp_path):
     out = tmp_path / "local"
     proc = batch("synthetic:kitchen:0", "synthetic:lab:1", tmp_path / "missing.r3d", "--out", out, tmp_path=tmp_path)
@@ -60,6 +61,8 @@ def test_batch_local_then_rerun_then_ray(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     again = json.loads((out / "summary.json").read_text())["sources"]
     assert all(s["stages"] == {"ingest": "skipped", "train": "skipped", "eval": "skipped"} for s in again)
+    for s in again:  # the figures of the run that did the stages are kept
+        assert s["seconds"] == by_name[s["name"]]["seconds"] and s["peak_rss_mb"] == by_name[s["name"]]["peak_rss_mb"]
     assert before == {n: (out / n / "field.ovaf").stat().st_mtime_ns for n in ("kitchen-0", "lab-1")}
 
     try:

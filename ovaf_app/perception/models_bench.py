@@ -101,13 +101,15 @@ def measure(device: str, batches: int, warm_up: bool = True) -> dict[str, float]
     frames = _frames(per * (w + batches))
     if warm_up:
         list(lab.label_frames(frames[:per]))
-    dets, times = 0, []
+    dets, times, cpu = 0, [], []
     for b in range(batches):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = list(lab.label_frames(frames[per * (w + b): per * (w + 1 + b)]))
         times.append((time.perf_counter() - t) / per)
+        cpu.append((time.process_time() - c) / per)
         dets += sum(len(fl.detections) for fl in out)
-    return {"s_per_frame": float(np.median(times)), "detections_per_frame": dets / (per * batches),
+    return {"s_per_frame": float(np.median(times)), "cpu_s_per_frame": float(np.median(cpu)),
+            "detections_per_frame": dets / (per * batches),
             "build_s": build_s, "frames_per_batch": per}
 
 
@@ -117,6 +119,7 @@ def run(quick: bool = False) -> dict:
     batches = 1 if quick else 2
     r = measure("cpu", batches, warm_up=not quick)
     out = {"label_models_s_per_frame_cpu": round(r["s_per_frame"], 3),
+           "label_models_cpu_time_s_per_frame": round(r["cpu_s_per_frame"], 3),  # CPU seconds: telling on a busy machine
            "label_models_detections_per_frame": round(r["detections_per_frame"], 1),
            "label_models_frames_per_batch": r["frames_per_batch"],
            "label_models_torch_threads": torch.get_num_threads(),
