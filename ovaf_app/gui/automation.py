@@ -57,6 +57,8 @@ class Harness:
             threading.Thread(target=self._watchdog, daemon=True).start()
 
     def _post(self, fn: Callable[[], None]) -> None:
+        if self.ctl.closed:  # nothing may be posted to a window that is closing (Open3D then never returns)
+            return
         self.ctl.app.post_to_main_thread(self.ctl.view.window, self.ctl.guard(fn))
 
     # --- controller events ---------------------------------------------------------------------------
