@@ -58,10 +58,9 @@ def panel_entity(slug: str, leaf: str) -> str:
 
 
 def import_rerun():
-    try:
-        import rerun as rr
-    except ImportError:
-        raise OvafError("--rerun needs rerun-sdk (pip install 'ovaf[rerun]')") from None
+    """The rerun module, imported on first use (it costs ~0.3 s of start-up for commands that log nothing)."""
+    import rerun as rr
+
     return rr
 
 

@@ -12,6 +12,6 @@ RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends make \
 ARG TORCH_INDEX_URL=""
 RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
 COPY . .
-RUN pip install -c packaging/constraints.txt -e ".[rerun]"
+RUN pip install -c packaging/constraints.txt -e "."
 ENTRYPOINT ["python", "app.py"]
 CMD ["--help"]

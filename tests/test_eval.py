@@ -14,7 +14,7 @@ from ovaf_app.eval.metrics import evaluate, query_metrics
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
-from ovaf_app.query.engine import load_text_encoder
+from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.result import QueryResult, Region
 from ovaf_app.scene.fusion import FusionConfig
 from ovaf_app.scene.model import Scene
@@ -115,7 +115,7 @@ def test_grasp_target_metric_checks_the_contact_point_lies_on_a_target_part(gt_s
 
 
 def test_eval_cli_on_oracle_field_and_table(tmp_path, gt_store, capsys):
-    cache = oracle_cache(gt_store, load_text_encoder(None), noise=0.03)
+    cache = oracle_cache(gt_store, TextEncoder.load(None), noise=0.03)
     field = save_header_only_field(tmp_path / "f.ovaf", {"scene_fingerprint": gt_store.fingerprint})
     cache.save(features_path_for(field))
     out = tmp_path / "m.json"
@@ -203,7 +203,7 @@ def test_text_ceiling_names_the_part_the_instruction_is_nearest_to(gt_store):
     from ovaf_app.eval.benchmark import text_ceiling
     from ovaf_app.perception.labelset import LabelSet
 
-    enc = load_text_encoder(None)
+    enc = TextEncoder.load(None)
     texts = ["background", "pull the refrigerator handle", "turn the tap handle to get water", "feed the cat"]
     info = [{"object": None, "part": None}, {"object": "refrigerator", "part": "handle"},
             {"object": "tap", "part": "handle"}, {"object": "cat", "part": "bowl"}]  # no cat in the scene

@@ -28,7 +28,7 @@ from ovaf_app.cli import main as cli_main
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.field.features import FeatureCache, HeadFeatures, features_path_for
 from ovaf_app.field.io import save_header_only_field
-from ovaf_app.query.engine import load_text_encoder
+from ovaf_app.perception.text import TextEncoder
 from ovaf_app.scene.store import SceneStore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +51,7 @@ def world(tmp_path_factory) -> World:
     scene = make_scene(d / "scene")
     store = SceneStore(scene)
     field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
-    oracle_cache(store, load_text_encoder(None), noise=0.03).save(features_path_for(field))
+    oracle_cache(store, TextEncoder.load(None), noise=0.03).save(features_path_for(field))
     capture, _ = make_sevenscenes(d / "capture", n=3, size=(64, 48))
     # Warm every cache a later case would otherwise create (segments, labels, text embeddings), so that a
     # failing case leaves the folder exactly as it found it.

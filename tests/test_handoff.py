@@ -14,7 +14,7 @@ from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import export
-from ovaf_app.query.engine import load_text_encoder
+from ovaf_app.perception.text import TextEncoder
 from ovaf_app.scene.ply import read_ply
 from ovaf_app.scene.store import SceneStore
 
@@ -26,7 +26,7 @@ def oracle(tmp_path_factory):
     """A tiny labelled scene and a field file with its oracle feature cache beside it (as in test_query)."""
     d = tmp_path_factory.mktemp("oracle")
     store = SceneStore(make_scene(d / "scene"))
-    cache = oracle_cache(store, load_text_encoder(None), noise=0.03)
+    cache = oracle_cache(store, TextEncoder.load(None), noise=0.03)
     field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
     return store, field

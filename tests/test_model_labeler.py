@@ -14,7 +14,7 @@ pytest.importorskip("transformers")
 import torch  # noqa: E402
 
 from ovaf_app.errors import OvafError  # noqa: E402
-from ovaf_app.perception import models  # noqa: E402
+from ovaf_app.perception import model_nets, models  # noqa: E402
 from ovaf_app.perception.superres import ClassicalUpscaler  # noqa: E402
 from ovaf_app.scene.model import Frame, Intrinsics  # noqa: E402
 
@@ -209,7 +209,7 @@ def test_networks_loaded_once_per_process(tiny, frames):
     b = models.ModelLabeler(_config(tiny, max_detections=2))
     assert a.detector.model is b.detector.model and a.segmenter.model is b.segmenter.model
     for role, key in (("detector", "owl2"), ("segmenter", "seg"), ("clip", "clip")):
-        assert models.LOAD_COUNTS[(role, tiny[key])] == 1
+        assert model_nets.LOAD_COUNTS[(role, tiny[key])] == 1
 
 
 def test_deterministic_and_text_embeddings_cached(tiny, frames):
@@ -329,8 +329,8 @@ def test_missing_model_is_one_line_error(tiny, tmp_path):
 
 
 def test_clip_text_encoder(tiny):
-    enc = models.ClipTextEncoder.load(tiny["clip"], device="cpu")
-    assert enc is models.ClipTextEncoder.load(f"clip:{tiny['clip']}", device="cpu")
+    enc = model_nets.ClipTextEncoder.load(tiny["clip"], device="cpu")
+    assert enc is model_nets.ClipTextEncoder.load(f"clip:{tiny['clip']}", device="cpu")
     assert enc.name == f"clip:{tiny['clip']}" and enc.dim == 8
     e = enc.encode(["open the fridge", "press the switch", "open the fridge"])
     assert e.shape == (3, 8) and e.dtype == np.float32

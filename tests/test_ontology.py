@@ -80,12 +80,12 @@ def test_bad_ontology_is_a_one_line_input_error(tmp_path):
 
 
 def test_model_labeller_default_vocabulary_is_the_ontology():
-    from ovaf_app.perception.models import _Knowledge
+    from ovaf_app.perception.models import part_specs, vocabulary_key
 
-    k = _Knowledge(None, "{part} of the {object}")
+    k = Knowledge.load()
     assert len(k.objects) >= 300 and "plastic_food_container" in k.objects and "refrigerator" in k.objects
-    assert k.key("television") == "tv"
-    assert {s.part for s in k.parts("plastic_food_container")} == {"body", "lid"}
+    assert vocabulary_key(k, "television") == "tv" and vocabulary_key(k, "light switch") == "light_switch"
+    assert {s.part for s in part_specs(k, "plastic_food_container", "{part} of the {object}")} == {"body", "lid"}
 
 
 def test_region_naming_vocabulary_leaves_out_rule_made_entries(kn):

@@ -18,7 +18,8 @@ from ovaf_app import native
 from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import export
-from ovaf_app.query.engine import QueryEngine, load_text_encoder
+from ovaf_app.perception.text import TextEncoder
+from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.regions import find_regions
 from ovaf_app.query.result import Region
@@ -35,7 +36,7 @@ def oracle(tmp_path_factory):
     """A tiny labelled scene, its oracle feature cache, and a field file with the cache beside it."""
     d = tmp_path_factory.mktemp("oracle")
     store = SceneStore(make_scene(d / "scene"))
-    enc = load_text_encoder(None)
+    enc = TextEncoder.load(None)
     cache = oracle_cache(store, enc, noise=0.03)
     field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
@@ -263,7 +264,7 @@ def test_engine_averages_the_field_with_its_stored_observations(oracle):
     from ovaf_app.field.observed import observed_name
 
     store, cache, _ = oracle
-    obs = oracle_cache(store, load_text_encoder(None), noise=0.08, seed=1, rank=16)  # another basis and rank
+    obs = oracle_cache(store, TextEncoder.load(None), noise=0.08, seed=1, rank=16)  # another basis and rank
     both = FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in obs.heads.items()}}, dict(cache.meta))
     texts = ["pull the handle of the refrigerator", "open the fridge door", "turn on the light"]
     _, field_only, _ = QueryEngine.from_cache(store, cache).scores(texts)

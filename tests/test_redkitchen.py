@@ -39,7 +39,7 @@ def test_real_kitchen_scene_gets_ground_truth_and_evaluates(redkitchen, tmp_path
     from ovaf_app.eval.oracle import oracle_cache
     from ovaf_app.field.features import features_path_for
     from ovaf_app.field.io import save_header_only_field
-    from ovaf_app.query.engine import load_text_encoder
+    from ovaf_app.perception.text import TextEncoder
     from ovaf_app.scene.store import SceneStore
 
     store = SceneStore(build_scene(redkitchen, tmp_path / "rk", stride=10, voxel=0.025))  # small: a fast test
@@ -50,7 +50,7 @@ def test_real_kitchen_scene_gets_ground_truth_and_evaluates(redkitchen, tmp_path
     assert len(parts) >= 12 and (counts >= 3).sum() >= 12, counts
     assert all(p["description"] and p["affordance"] for p in parts)
     # `eval` runs on it: an oracle feature cache (the ground truth's own texts) answers nearly everything.
-    cache = oracle_cache(store, load_text_encoder(None), noise=0.02)
+    cache = oracle_cache(store, TextEncoder.load(None), noise=0.02)
     field = save_header_only_field(tmp_path / "f.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
     out = tmp_path / "eval.json"

@@ -15,7 +15,7 @@ import pytest
 from ovaf_app.eval.oracle import QUERIES, make_scene, oracle_cache
 from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
-from ovaf_app.query.engine import load_text_encoder
+from ovaf_app.perception.text import TextEncoder
 from ovaf_app.scene.store import SceneStore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +79,7 @@ def open_in_chromium(page: Path, tmp_path: Path) -> tuple[dict, list[str]]:
 def oracle(tmp_path_factory):
     d = tmp_path_factory.mktemp("oracle")
     store = SceneStore(make_scene(d / "scene"))
-    cache = oracle_cache(store, load_text_encoder(None), noise=0.03)
+    cache = oracle_cache(store, TextEncoder.load(None), noise=0.03)
     field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
     return store, field

@@ -12,7 +12,7 @@ from ovaf_app.eval.oracle import QUERIES, make_scene, oracle_cache
 from ovaf_app.eval.scenefun3d import rle_decode, rle_encode
 from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
-from ovaf_app.query.engine import load_text_encoder
+from ovaf_app.perception.text import TextEncoder
 from ovaf_app.scene.store import SceneStore
 
 
@@ -42,7 +42,7 @@ def test_rle_matches_the_benchmark_format():
 def oracle(tmp_path_factory):
     root = tmp_path_factory.mktemp("sf3d")
     store = SceneStore(make_scene(root / "scene"))
-    cache = oracle_cache(store, load_text_encoder(None), noise=0.03)
+    cache = oracle_cache(store, TextEncoder.load(None), noise=0.03)
     field = save_header_only_field(root / "f.ovaf", {"scene_fingerprint": store.fingerprint})
     cache.save(features_path_for(field))
     queries = [dict(q) for q in QUERIES]

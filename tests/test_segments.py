@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from ovaf_app.eval.oracle import make_scene, oracle_cache
-from ovaf_app.query.engine import QueryEngine, load_text_encoder
+from ovaf_app.perception.text import TextEncoder
+from ovaf_app.query.engine import QueryEngine
 from ovaf_app.scene.segments import (SegmentConfig, compute_segments, ensure_segments, segments_path,
                                      smooth_coefficients)
 from ovaf_app.scene.store import SceneStore
@@ -163,7 +164,7 @@ def test_segment_kernel_gives_the_reference_labels(cfg):
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     store = SceneStore(make_scene(tmp_path_factory.mktemp("seg") / "scene"))
-    return store, oracle_cache(store, load_text_encoder(None), noise=0.03)
+    return store, oracle_cache(store, TextEncoder.load(None), noise=0.03)
 
 
 def test_ensure_segments_caches_per_scene(scene):

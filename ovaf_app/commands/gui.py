@@ -96,11 +96,6 @@ def run(args: argparse.Namespace) -> int:
         raise OvafError(f"{why}: {HEADLESS_HINT}")
     sample = None
     if args.scene is None:
-        try:
-            from .. import pipeline  # noqa: F401  (the lead's module: builds and trains the sample)
-        except ImportError:
-            raise OvafError("the bundled sample is not available in this build (ovaf_app.pipeline is missing); "
-                            "open a scene instead: ovaf gui SCENE --field FIELD") from None
         sample = "kitchen"
     automated = any(v is not None for v in (args.query, args.screenshot, args.export, args.report)) or args.quit
     automation = Automation(query=args.query, screenshot=Path(args.screenshot) if args.screenshot else None,

@@ -88,16 +88,16 @@ def run(args: argparse.Namespace) -> int:
                                point_size=args.point_size, mode=args.color, targets=args.targets,
                                legend=not args.no_legend, force=True, timings=timings, layout=args.layout)
         if args.rerun:
-            from ..render.rerun_log import write_recording
+            from ..query.rerun_log import log_results
 
-            write_recording(staged[1], store, [result] if result else [], force=True)
+            log_results(staged[1], store, [result] if result else [], force=True)
     print(f"wrote {out} ({args.width}x{args.height}, view {args.view}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
           f"(render {timings.get('render_ms', 0):.0f} ms)")
     if args.rerun:
         print(f"wrote {args.rerun}")
     if args.rerun_connect:
-        from ..render.rerun_log import write_recording
+        from ..query.rerun_log import log_results
 
-        write_recording(None, store, [result] if result else [], connect=args.rerun_connect)
+        log_results(None, store, [result] if result else [], connect=args.rerun_connect)
         print(f"sent to the Rerun viewer at {args.rerun_connect}")
     return 0

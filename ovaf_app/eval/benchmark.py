@@ -209,7 +209,7 @@ def text_ceiling(store: SceneStore, labels, queries: list[dict]) -> dict[str, An
     Only label texts naming an (object, part) of the ground truth compete: texts of absent objects (wrong names,
     spurious boxes) land on few, scattered points and rarely take a selection.
     """
-    from ..query.engine import load_text_encoder
+    from ..perception.text import TextEncoder
 
     info = labels.meta.get("aff_info") or []
     named = [(i.get("object"), i.get("part")) for i in info]
@@ -220,7 +220,7 @@ def text_ceiling(store: SceneStore, labels, queries: list[dict]) -> dict[str, An
     if present and queries:
         emb = np.asarray(labels.aff_emb, np.float32)[present]
         emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
-        sims = load_text_encoder(labels.meta.get("text_encoder")).encode([q["text"] for q in queries]) @ emb.T
+        sims = TextEncoder.load(labels.meta.get("text_encoder")).encode([q["text"] for q in queries]) @ emb.T
         for q, row in zip(queries, sims):
             best = present[int(np.argmax(row))]
             wanted = {parts[t] for t in q.get("targets", []) if t in parts}

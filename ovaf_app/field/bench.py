@@ -157,9 +157,6 @@ def run(quick: bool = False) -> dict:
     if quick:
         res["train_seconds_kitchen_skipped"] = "quick run"
         return res
-    try:
-        # The plot goes next to the bench JSON when the runner says where that is (OVAF_BENCH_OUT).
-        res.update(kitchen_time_to_quality(Path(os.environ.get("OVAF_BENCH_OUT", "bench_out"))))
-    except ImportError as exc:
-        res["train_seconds_kitchen_skipped"] = f"pipeline stage missing ({exc.name})"
+    # The plot goes next to the bench JSON when the runner says where that is (OVAF_BENCH_OUT).
+    res.update(kitchen_time_to_quality(Path(os.environ.get("OVAF_BENCH_OUT", "bench_out"))))
     return res

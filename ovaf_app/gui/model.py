@@ -93,8 +93,8 @@ class SessionModel:
 
     @staticmethod
     def write_rerun(path: Path, store: SceneStore, results: list[QueryResult]) -> Path:
-        from ..render.rerun_log import write_recording
-        return write_recording(path, store, results, force=True)
+        from ..query.rerun_log import log_results
+        return log_results(path, store, results, force=True)
 
     def describe(self, engine, index: int, k: int = 5) -> list[tuple[str, float]]:
         if engine is None:

@@ -313,14 +313,10 @@ class AnnotationLabeler:
 
 # --- helpers ----------------------------------------------------------------------------------------
 def _load_clip(name: str, device: str):
-    try:
-        from . import models
-        from ..device import resolve_device
+    from ..device import resolve_device
+    from .model_nets import ClipModel
 
-        return models.ClipModel(name, resolve_device(str(device)), "float32")
-    except ImportError as exc:
-        raise OvafError(f"CLIP crop embeddings ({name}) need ovaf_app.perception.models and transformers "
-                        f"({exc}); leave 'clip' unset for the text-embedding substitute") from None
+    return ClipModel(name, resolve_device(str(device)), "float32")
 
 
 def _clip_box(box: np.ndarray, W: int, H: int) -> tuple[int, int, int, int]:

@@ -51,7 +51,7 @@ def build_models(device: str = "cpu") -> dict[str, tuple]:
     import torch
     import transformers as T
 
-    from . import models
+    from . import model_nets
 
     torch.manual_seed(0)
     tok = _tokenizer()
@@ -70,7 +70,7 @@ def build_models(device: str = "cpu") -> dict[str, tuple]:
              "clip": (clip, None, T.CLIPImageProcessor())}
     for role, (m, t, p) in built.items():
         m = m.to(device).eval()
-        models._LOADED[(role, NAMES[role], device, "float32")] = (m, t, p)
+        model_nets._LOADED[(role, NAMES[role], device, "float32")] = (m, t, p)
         built[role] = (m, t, p)
     return built
 
@@ -89,14 +89,14 @@ def _frames(n: int, seed: int = 0):
 
 
 def measure(device: str, batches: int, warm_up: bool = True) -> dict[str, float]:
-    from .models import DEFAULTS, ModelLabeler
+    from .models import ModelLabeler
 
     t0 = time.perf_counter()
     build_models(device)
     build_s = time.perf_counter() - t0
-    cfg = {**NAMES, "device": device, "thresholds": {**DEFAULTS["thresholds"], "detection": 0.0}}
+    cfg = {**NAMES, "device": device, "thresholds": {"detection": 0.0}}
     lab = ModelLabeler(cfg)
-    per = int(lab.cfg["batch_sizes"]["frames"])
+    per = int(lab.cfg.batch_sizes.frames)
     w = 1 if warm_up else 0
     frames = _frames(per * (w + batches))
     if warm_up:

@@ -49,11 +49,8 @@ def make_labeler(store: SceneStore, name: str, config: dict[str, Any], noise: fl
         from .annotations import AnnotationLabeler
 
         return AnnotationLabeler(store, config, noise=noise, text_encoder=text)
-    try:
-        from .models import ModelLabeler
-    except ImportError as exc:
-        raise OvafError(f"the models labeller is not available ({exc}); install transformers "
-                        "(pip install 'ovaf[models]') or use --labeler annotations on a scene with ground truth") from None
+    from .models import ModelLabeler
+
     return ModelLabeler(config)
 
 

@@ -100,9 +100,9 @@ def make_scene(out: str | Path, n_points: int = 20000, seed: int = 0, num_frames
 
 def make_field(store: SceneStore, field_path: str | Path, noise: float = 0.02, seed: int = 0) -> Path:
     """Write a placeholder field file and, beside it, a FeatureCache built from the ground-truth parts."""
-    from ..query.engine import DEFAULT_TEXT_ENCODER, load_text_encoder
+    from ..perception.text import TextEncoder
 
-    enc = load_text_encoder(DEFAULT_TEXT_ENCODER)
+    enc = TextEncoder.load("all-MiniLM-L6-v2")
     ids = store.gt_part_ids()
     aff_texts = [BACKGROUND[2]] + [p[4] for p in PARTS]
     obj_texts = [f"a photo of a {BACKGROUND[0]}"] + [f"a photo of a {p[1]}" for p in PARTS]
