@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from ovaf_app.eval.redkitchen import LABELS, box_mask, build_scene, load_labels, part_ids
 

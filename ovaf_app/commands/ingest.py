@@ -7,14 +7,16 @@ import sys
 from pathlib import Path
 
 from ..errors import OvafError
+from ..scene.readers import READERS
 
-FORMATS = ("auto", "record3d", "scannet", "sevenscenes", "scenefun3d")
+FORMATS = ("auto", *READERS.names())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("src", nargs="?", help="capture file or folder")
     p.add_argument("--out", required=True, help="scene folder to write")
-    p.add_argument("--format", choices=FORMATS, default="auto")
+    p.add_argument("--format", choices=FORMATS, default="auto",
+                   help="capture format (default: detected; " + "; ".join(f"{n}: {READERS.help(n)}" for n in READERS) + ")")
     p.add_argument("--synthetic", choices=("kitchen", "lab", "home", "floor"),
                    help="generate a synthetic sample scene instead")
     p.add_argument("--rooms", type=int, default=2, help="rooms of a synthetic floor (default 2)")

@@ -5,16 +5,18 @@ import argparse
 from collections import Counter
 
 from ..errors import OvafError
+from ..perception.base import LABELER_CHOICES
+from ..perception.keyframes import MODES as KEYFRAME_MODES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="scene folder (from `ovaf ingest`)")
-    p.add_argument("--labeler", choices=("auto", "annotations", "models"), default="auto",
+    p.add_argument("--labeler", choices=LABELER_CHOICES, default="auto",
                    help="auto: annotations when the scene has ground truth (labels.json + part_ids.npy), else models")
     p.add_argument("--config", metavar="FILE", help="perception config (JSON or TOML)")
     p.add_argument("--noise", type=float, default=None,
                    help="simulated-perception noise scale of the annotations labeller (0 clean, 1 default, 2 harsh)")
-    p.add_argument("--keyframes", choices=("auto", "all"), default=None,
+    p.add_argument("--keyframes", choices=KEYFRAME_MODES, default=None,
                    help="label every frame, or only those that add views (default: the config's, else all)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of frames, detections, labels")
     p.add_argument("--force", action="store_true", help="recompute even when cached; replace an existing --rerun file")

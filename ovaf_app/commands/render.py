@@ -7,6 +7,8 @@ import time
 from pathlib import Path
 
 from ..errors import OvafError
+from ..render.colors import COLOR_MODES
+from ..render.geometry import TARGET_STYLES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -18,9 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=720)
     p.add_argument("--view", default="auto",
                    help="auto (frames the answer, from the side the cameras saw), front, top, or a frame name/id")
-    p.add_argument("--color", choices=("highlight", "heatmap", "rgb"), default=None,
+    p.add_argument("--color", choices=COLOR_MODES.names(), default=None,
                    help="point colours (default: highlight with --text, else rgb)")
-    p.add_argument("--targets", choices=("gripper", "arrows", "frames", "none"), default="gripper",
+    p.add_argument("--targets", choices=TARGET_STYLES.names(), default="gripper",
                    help="grasp-target glyphs (default: a two-finger gripper to scale)")
     p.add_argument("--layout", choices=("inset", "single"), default="inset",
                    help="inset (default): with --text and --view auto, the room's overview with the answer framed and "

@@ -6,6 +6,8 @@ import sys
 from pathlib import Path
 
 from ..errors import OvafError
+from ..perception.base import LABELER_CHOICES
+from ..perception.keyframes import MODES as KEYFRAME_MODES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -15,14 +17,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="FIELD.ovaf", help="field file to write (feature cache beside it)")
     p.add_argument("--config", metavar="FILE", help="field config (JSON or TOML) over the preset")
     p.add_argument("--preset", choices=sorted(PRESETS), help="base settings (default: default, or the file's)")
-    p.add_argument("--variant", choices=VARIANTS, help="ablation variant (default: full)")
+    p.add_argument("--variant", choices=VARIANTS.names(),
+                   help="ablation variant (default: full; " + "; ".join(f"{v}: {VARIANTS.help(v)}" for v in VARIANTS) + ")")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default: auto)")
     p.add_argument("--resume", action="store_true", help="continue from FIELD.ovaf.ckpt if an earlier run stopped")
     p.add_argument("--force", action="store_true", help="replace an existing field file")
-    p.add_argument("--labeler", default=None, choices=("auto", "annotations", "models"),
+    p.add_argument("--labeler", default=None, choices=LABELER_CHOICES,
                    help="where labels come from (default: as the last `ovaf label` of the scene, with its --config "
                         "and --noise; else annotations when the scene has ground truth, models otherwise)")
-    p.add_argument("--keyframes", choices=("auto", "all"), default=None,
+    p.add_argument("--keyframes", choices=KEYFRAME_MODES, default=None,
                    help="label every frame, or only those that add views (default: as the last `ovaf label`, "
                         "else the config's, else all)")
     p.add_argument("--max-steps", type=int, help="override the number of training steps")

@@ -40,17 +40,17 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import OvafError
+from ..field.config import VARIANTS
 from ..io_utils import atomic_path, write_json
 from ..scene.store import SceneStore
 from .metrics import evaluate
 
-VARIANTS = ("full", "visual_only", "affordance_only", "concat", "no_neighbourhood")
 BASELINES = ("fusion", "object_level")
 # Query-engine ablations: method -> (the method whose features it queries, QueryEngine arguments).
 ENGINE_ABLATIONS = {"field_only": ("full", {"observed": 0.0}), "no_segment_prior": ("full", {"smoothing": 0.0}),
                     "field_only_no_segment_prior": ("full", {"observed": 0.0, "smoothing": 0.0}),
                     "fusion_no_segment_prior": ("fusion", {"smoothing": 0.0})}
-METHODS = (VARIANTS + ("field_only", "no_segment_prior", "field_only_no_segment_prior") + BASELINES
+METHODS = (VARIANTS.names() + ("field_only", "no_segment_prior", "field_only_no_segment_prior") + BASELINES
            + ("fusion_no_segment_prior",))
 # The lead over the fusion baseline, four ways: (name, method, baseline). The baseline as the issue and the
 # published methods define it has no segment prior; giving it our engine's prior is the stricter comparison.
@@ -501,7 +501,6 @@ def run_benchmark(out: str | Path, scenes: tuple[str, ...] = ("kitchen", "lab"),
     written = plots(report, out)
     for s in report["scenes"]:
         s.pop("_hist", None)
-        ms = s["methods"]
         s["fusion_gaps"] = fusion_gaps(s)
     report["plots"] = [p.name for p in written]
     write_json(out / "benchmark.json", report)

@@ -1,13 +1,7 @@
 """Field configuration: grid, neighbourhood, fusion, losses and training schedule, with presets and variants.
 
-Presets: "default" (the sample kitchen trains to final quality in <= 2 min on a 2-core CPU), "fast"
-(a quick, coarser field) and "tiny" (unit tests). Variants are the ablations of the evaluation:
-  full              neighbourhood tokens + heat embedding, fused by multi-head attention, both heads
-  visual_only       visual head and loss only (alpha = 0, no heat input)
-  affordance_only   affordance head and loss only (beta = 0)
-  concat            neighbourhood tokens and heat embedding concatenated and projected (no attention)
-  no_neighbourhood  the centre token alone (+ heat embedding): no neighbourhood, hence no attention
-`from_file` reads a JSON or TOML object of field names (an optional "preset" key picks the base).
+Presets: "default" (the sample scenes' settings), "fast" (a quick, coarser field) and "tiny" (unit tests).
+Variants (`VARIANTS`) are the ablations of the evaluation. `from_file` reads a JSON or TOML object of field names (an optional "preset" key picks the base).
 """
 from __future__ import annotations
 
@@ -17,8 +11,16 @@ from typing import Any
 
 from ..errors import InputError
 from ..io_utils import read_config_file
+from ..registry import Registry
 
-VARIANTS = ("full", "visual_only", "affordance_only", "concat", "no_neighbourhood")
+# The field's variants (the paper's ablations); the rules behind each name are FieldConfig's properties and
+# field/model.py's fusion.
+VARIANTS: Registry = Registry("field variant")
+VARIANTS.register("full", "full", "neighbourhood tokens + heat embedding fused by multi-head attention, both heads")
+VARIANTS.register("visual_only", "visual_only", "visual head and loss only (alpha = 0, no heat input)")
+VARIANTS.register("affordance_only", "affordance_only", "affordance head and loss only (beta = 0)")
+VARIANTS.register("concat", "concat", "neighbourhood tokens and heat embedding concatenated and projected")
+VARIANTS.register("no_neighbourhood", "no_neighbourhood", "the centre token alone (+ heat embedding), no attention")
 
 
 @dataclass(frozen=True)

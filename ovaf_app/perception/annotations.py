@@ -29,56 +29,20 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, Iterable, Iterator
+from dataclasses import asdict, dataclass
+from typing import Any, Iterable, Iterator, Mapping
 
 import cv2
 import numpy as np
 
-from ..errors import InputError, OvafError
+from ..errors import InputError
 from ..scene.model import Frame
 from ..scene.store import SceneStore
+from .annotations_config import AnnotationLabelerConfig, PerceptionNoise
 from .base import AffordanceMap, Detection, FrameLabels
 from .knowledge import Knowledge
 from .text import TextEncoder
 
-GT_SOURCES = ("auto", "2d", "3d")
-
-
-@dataclass(frozen=True)
-class NoiseConfig:
-    """Simulated perception noise at the DEFAULT level (noise = 1); see `scaled`."""
-
-    miss_rate: float = 0.08          # chance any visible object is missed
-    small_miss: float = 0.30         # extra miss chance for small objects: small_miss * exp(-sqrt(px) / 30)
-    min_pixels: int = 40             # objects with fewer visible pixels are never detected (not scaled)
-    spurious_per_frame: float = 0.4  # Poisson rate of false-positive detections per frame
-    wrong_label_rate: float = 0.06   # chance a detection is named after a confusable object
-    box_jitter: float = 0.06         # std of each box edge, fraction of the box side
-    mask_res: int = 28               # instance-mask resolution across the box (at noise 1)
-    mask_jitter_px: float = 2.0      # max random dilation/erosion of the instance mask, pixels
-    cam_res: int = 14                # heatmap (class-activation map) resolution across the box (at noise 1)
-    heat_blur: float = 0.6           # Gaussian blur of the CAM, std in cells
-    heat_offset: float = 0.4         # std of the CAM's shift, cells
-    heat_noise: float = 0.05         # additive noise on the CAM (fraction of its peak)
-    peak_low: float = 0.8            # visible parts peak uniformly in [peak_low, 1]
-    absent_peak: float = 0.3         # mean peak of a blob for a part that is not visible
-    score_std: float = 0.08          # std of detection scores around ~0.85
-
-    def scaled(self, noise: float) -> "NoiseConfig":
-        """Every rate and magnitude times `noise`; resolutions divided by it (0 = perfect perception)."""
-        n = max(0.0, float(noise))
-        res = (lambda r: 0 if n == 0 else max(2, int(round(r / n))))
-        return replace(self, miss_rate=self.miss_rate * n, small_miss=self.small_miss * n,
-                       spurious_per_frame=self.spurious_per_frame * n, wrong_label_rate=self.wrong_label_rate * n,
-                       box_jitter=self.box_jitter * n, mask_res=res(self.mask_res),
-                       mask_jitter_px=self.mask_jitter_px * n, cam_res=res(self.cam_res),
-                       heat_blur=self.heat_blur * n, heat_offset=self.heat_offset * n,
-                       heat_noise=self.heat_noise * n, peak_low=1.0 - (1.0 - self.peak_low) * min(n, 2.5),
-                       absent_peak=self.absent_peak * n, score_std=self.score_std * n)
-
-
-DEFAULT_NOISE = NoiseConfig()
 
 
 @dataclass
@@ -91,39 +55,33 @@ class _Instance:
 class AnnotationLabeler:
     """perception.base.Labeler from ground truth with simulated, seeded perception noise.
 
-    config keys: "seed" (0), "noise" (scale, 1.0), "noise_params" (NoiseConfig field overrides),
-    "gt_source" ("auto": 2D masks when the scene has them, else 3D part ids), "clip" (CLIP model for crop
-    embeddings; default none = text substitute), "text_encoder", "knowledge" (user knowledge JSON).
+    Settings: perception/annotations_config.py (AnnotationLabelerConfig).
     """
 
     name = "annotations"
 
-    def __init__(self, store: SceneStore, config: dict[str, Any] | None = None, noise: float | None = None,
-                 knowledge: Knowledge | None = None, text_encoder: TextEncoder | None = None):
-        cfg = dict(config or {})
+    needs_ground_truth = True
+
+    def __init__(self, store: SceneStore, config: Mapping[str, Any] | AnnotationLabelerConfig | None = None,
+                 noise: float | None = None, knowledge: Knowledge | None = None,
+                 text_encoder: TextEncoder | None = None):
+        cfg = self.cfg = (config if isinstance(config, AnnotationLabelerConfig)
+                          else AnnotationLabelerConfig.from_mapping(config, noise))
         if not store.has_ground_truth:
             raise InputError(store.path, "has no ground truth (labels.json + part_ids.npy) for the annotations "
                                          "labeller; use --labeler models")
         self.store = store
-        self.seed = int(cfg.get("seed", 0))
-        self.noise_scale = float(cfg.get("noise", 1.0) if noise is None else noise)
-        if not math.isfinite(self.noise_scale) or self.noise_scale < 0:
-            raise OvafError(f"noise must be a number >= 0 (got {self.noise_scale})")
-        overrides = cfg.get("noise_params") or {}
-        known = {f.name for f in fields(NoiseConfig)}
-        if not isinstance(overrides, dict) or set(overrides) - known:
-            raise OvafError(f"noise_params: unknown keys {sorted(set(overrides) - known)} (known: {sorted(known)})")
-        self.noise = replace(DEFAULT_NOISE, **overrides).scaled(self.noise_scale)
-        self.gt_source = str(cfg.get("gt_source", "auto"))
-        if self.gt_source not in GT_SOURCES:
-            raise OvafError(f"gt_source must be one of {GT_SOURCES} (got {self.gt_source!r})")
+        self.seed = cfg.seed
+        self.noise_scale = cfg.noise
+        self.noise = cfg.perception_noise()
+        self.gt_source = cfg.gt_source
         # Parts the knowledge lacks are described by what the annotation says of them.
-        self.knowledge = (knowledge or Knowledge.load(cfg.get("knowledge"))).with_annotations(store.gt_parts())
-        self.text = text_encoder or TextEncoder.load(cfg.get("text_encoder"))
-        self.clip_name = cfg.get("clip") or None
+        self.knowledge = (knowledge or Knowledge.load(cfg.knowledge)).with_annotations(store.gt_parts())
+        self.text = text_encoder or TextEncoder.load(cfg.text_encoder)
+        self.clip_name = cfg.clip
         self._clip = None
         if self.clip_name:
-            self._clip = _load_clip(str(self.clip_name), cfg.get("device", "auto"))
+            self._clip = _load_clip(str(self.clip_name), cfg.device)
             self.visual_encoder, self.visual_dim = f"clip:{self.clip_name}", int(self._clip.dim)
         else:
             self.visual_encoder, self.visual_dim = f"text:{self.text.name}", self.text.dim
@@ -132,6 +90,17 @@ class AnnotationLabeler:
         self._tree = None
 
     # --- Labeler interface ----------------------------------------------------------------------
+    @classmethod
+    def create(cls, store: SceneStore, config: dict[str, Any], noise: float | None,
+               text: TextEncoder | None) -> "AnnotationLabeler":
+        return cls(store, config, noise=noise, text_encoder=text)
+
+    @staticmethod
+    def cache_key(store: SceneStore, config: dict[str, Any], noise: float | None) -> dict[str, Any]:
+        """Besides the config: the noise scale (--noise wins over the config's) and the ground truth's digest."""
+        return {"noise": float(config.get("noise", 1.0) if noise is None else noise),
+                "ground_truth": ground_truth_digest(store)}
+
     def config(self) -> dict[str, Any]:
         return {"labeler": self.name, "seed": self.seed, "noise_scale": self.noise_scale,
                 "noise": asdict(self.noise), "gt_source": self.gt_source, "visual_encoder": self.visual_encoder,
@@ -312,6 +281,19 @@ class AnnotationLabeler:
 
 
 # --- helpers ----------------------------------------------------------------------------------------
+def ground_truth_digest(store: SceneStore) -> str:
+    """Content hash of labels.json + part_ids.npy and the names/sizes of the 2D masks."""
+    h = hashlib.sha256()
+    for name in ("labels.json", "part_ids.npy"):
+        p = store.path / name
+        h.update(p.read_bytes() if p.is_file() else b"-")
+    gt = store.path / "gt"
+    if gt.is_dir():
+        for p in sorted(gt.iterdir()):
+            h.update(f"{p.name}:{p.stat().st_size};".encode())
+    return h.hexdigest()[:16]
+
+
 def _load_clip(name: str, device: str):
     from ..device import resolve_device
     from .model_nets import ClipModel
@@ -327,7 +309,7 @@ def _clip_box(box: np.ndarray, W: int, H: int) -> tuple[int, int, int, int]:
     return x0, y0, x1, y1
 
 
-def _degrade_mask(crop: np.ndarray, nz: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
+def _degrade_mask(crop: np.ndarray, nz: PerceptionNoise, rng: np.random.Generator) -> np.ndarray:
     """An instance mask as a mask head predicts it: low resolution across the box, ragged edges."""
     h, w = crop.shape
     m = crop.astype(np.float32)
@@ -343,7 +325,7 @@ def _degrade_mask(crop: np.ndarray, nz: NoiseConfig, rng: np.random.Generator) -
     return out
 
 
-def _cam_heat(part: np.ndarray, nz: NoiseConfig, rng: np.random.Generator, peak: float) -> np.ndarray:
+def _cam_heat(part: np.ndarray, nz: PerceptionNoise, rng: np.random.Generator, peak: float) -> np.ndarray:
     """A part mask (crop) -> a class-activation-like heatmap in [0, peak]."""
     h, w = part.shape
     if nz.cam_res == 0:
@@ -367,7 +349,7 @@ def _cam_heat(part: np.ndarray, nz: NoiseConfig, rng: np.random.Generator, peak:
     return (np.clip(up / max(float(up.max()), 1e-6), 0, 1) * peak).astype(np.float32)
 
 
-def _blob_heat(shape: tuple[int, int], where: np.ndarray, nz: NoiseConfig, rng: np.random.Generator,
+def _blob_heat(shape: tuple[int, int], where: np.ndarray, nz: PerceptionNoise, rng: np.random.Generator,
                peak: float) -> np.ndarray:
     """A weak, misplaced response: a Gaussian blob at a random point of the detection mask."""
     h, w = shape
@@ -381,4 +363,4 @@ def _blob_heat(shape: tuple[int, int], where: np.ndarray, nz: NoiseConfig, rng: 
     return np.clip(g * min(peak, 1.0), 0, 1).astype(np.float32)
 
 
-__all__ = ["AnnotationLabeler", "NoiseConfig", "DEFAULT_NOISE"]
+__all__ = ["AnnotationLabeler"]

@@ -6,6 +6,7 @@ from typing import Any, Iterable, Iterator, Protocol
 
 import numpy as np
 
+from ..registry import Registry
 from ..scene.model import Frame
 
 
@@ -38,12 +39,30 @@ class FrameLabels:
 
 
 class Labeler(Protocol):
-    """Anything that turns frames into FrameLabels. `config()` must capture everything that changes output."""
+    """Anything that turns frames into FrameLabels. The label cache key is the config file's settings plus
+    `cache_key(...)` (known before anything loads); `config()` records everything that changed the output."""
 
     name: str
+    needs_ground_truth: bool  # only runs on scenes with labels.json + part_ids.npy
     visual_encoder: str   # what visual_embedding lives in, e.g. "clip:openai/clip-vit-base-patch32" or "text:<model>"
     visual_dim: int
+
+    @classmethod
+    def create(cls, store: Any, config: dict[str, Any], noise: float | None, text: Any) -> "Labeler": ...
+
+    @staticmethod
+    def cache_key(store: Any, config: dict[str, Any], noise: float | None) -> dict[str, Any]: ...
 
     def config(self) -> dict[str, Any]: ...
 
     def label_frames(self, frames: Iterable[Frame]) -> Iterator[FrameLabels]: ...
+
+
+# Every labeller, by the name `label --labeler` and `train --labeler` take ("auto" picks annotations on scenes
+# with ground truth, else models). A new labeller is one module with a Labeler class plus one line here.
+LABELERS: Registry = Registry("labeller")
+LABELERS.register("annotations", "ovaf_app.perception.annotations:AnnotationLabeler",
+                  "simulated perception from the scene's ground truth (synthetic, SceneFun3D, labelled captures)")
+LABELERS.register("models", "ovaf_app.perception.models:ModelLabeler",
+                  "real networks through transformers: OWLv2 detector, CLIPSeg parts, CLIP crops")
+LABELER_CHOICES = ("auto", *LABELERS.names())

@@ -74,6 +74,7 @@ class ModelLabeler:
     """perception.base.Labeler over OWLv2/OWL-ViT + (super-resolution) + CLIPSeg + CLIP; see the module docstring."""
 
     name = "models"
+    needs_ground_truth = False
 
     def __init__(self, config: Mapping[str, Any] | ModelLabelerConfig | None = None):
         from ..device import resolve_device
@@ -103,6 +104,15 @@ class ModelLabeler:
             self.upscaler = LearnedUpscaler(model, sr, self.device, min_size, bs.superres)
         self.visual_encoder = f"clip:{cfg.clip}"
         self.visual_dim = self.clip.dim
+
+    @classmethod
+    def create(cls, store: Any, config: Mapping[str, Any], noise: float | None, text: Any) -> "ModelLabeler":
+        return cls(config)
+
+    @staticmethod
+    def cache_key(store: Any, config: Mapping[str, Any], noise: float | None) -> dict[str, Any]:
+        """Nothing besides the config (the networks' names are in it)."""
+        return {}
 
     def config(self) -> dict[str, Any]:
         """Everything that changes output (for cache hashing): models, prompts, vocabulary, thresholds, parts."""

@@ -25,33 +25,24 @@ from typing import Any
 from ..errors import InputError, OvafError
 from ..io_utils import mark_used, prune_cache, read_config_file, read_json, write_json
 from ..scene.store import SceneStore
+from .base import LABELER_CHOICES, LABELERS
 from .build import BuildConfig, build_labelset
 from .labelset import LabelSet
 from .refine import refine_labels
 from .knowledge import Knowledge
 from .text import TextEncoder, resolve_identity
 
-LABELERS = ("auto", "annotations", "models")
 FORMAT_VERSION = 4  # bump when the labelling code changes its output (3: texts embedded one at a time; 4: halo)
 UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise", "keyframes")  # hashed elsewhere, or output-neutral
 
 
 def resolve_labeler_name(store: SceneStore, labeler: str) -> str:
-    if labeler not in LABELERS:
-        raise OvafError(f"labeler must be one of {', '.join(LABELERS)} (got {labeler!r})")
+    """The registered labeller `labeler` names; "auto" = annotations with ground truth, else models."""
     if labeler == "auto":
         return "annotations" if store.has_ground_truth else "models"
+    if labeler not in LABELERS:
+        raise OvafError(f"labeler must be one of {', '.join(LABELER_CHOICES)} (got {labeler!r})")
     return labeler
-
-
-def make_labeler(store: SceneStore, name: str, config: dict[str, Any], noise: float | None, text: TextEncoder):
-    if name == "annotations":
-        from .annotations import AnnotationLabeler
-
-        return AnnotationLabeler(store, config, noise=noise, text_encoder=text)
-    from .models import ModelLabeler
-
-    return ModelLabeler(config)
 
 
 def load_config(path: str | Path | None) -> dict[str, Any]:
@@ -79,19 +70,6 @@ def _keyframe_options(cfg: dict[str, Any], keyframes: str | None):
 
 def config_hash(parts: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def ground_truth_digest(store: SceneStore) -> str:
-    """Content hash of labels.json + part_ids.npy and the names/sizes of the 2D masks."""
-    h = hashlib.sha256()
-    for name in ("labels.json", "part_ids.npy"):
-        p = store.path / name
-        h.update(p.read_bytes() if p.is_file() else b"-")
-    gt = store.path / "gt"
-    if gt.is_dir():
-        for p in sorted(gt.iterdir()):
-            h.update(f"{p.name}:{p.stat().st_size};".encode())
-    return h.hexdigest()[:16]
 
 
 # Label caches kept per scene, most recently used first: the benchmark's five noise levels and a few configs
@@ -147,8 +125,9 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     """
     cfg = dict(config or {})
     name = resolve_labeler_name(store, labeler)
-    if name == "annotations" and not store.has_ground_truth:
-        raise InputError(store.path, "has no ground truth (labels.json + part_ids.npy): the annotations labeller "
+    kind = LABELERS.get(name)
+    if kind.needs_ground_truth and not store.has_ground_truth:
+        raise InputError(store.path, f"has no ground truth (labels.json + part_ids.npy): the {name} labeller "
                                      "needs it; use --labeler models")
     build_cfg = BuildConfig.from_dict(cfg.get("build"))
     stride, max_frames = int(cfg.get("stride", 1)), cfg.get("max_frames")
@@ -166,9 +145,7 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
         from ..scene.segments import SegmentConfig
 
         key["segments"] = SegmentConfig().digest()
-    if name == "annotations":
-        key["noise"] = float(cfg.get("noise", 1.0) if noise is None else noise)
-        key["ground_truth"] = ground_truth_digest(store)
+    key.update(kind.cache_key(store, cfg, noise))
     h = config_hash(key)
     path = cache_path(store, h)
     if path.is_file() and not force and not rerun_path:
@@ -178,12 +155,8 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
             return ls
         except InputError:
             pass  # a corrupt cache entry is rebuilt
-    if name == "models":  # its networks fail fast when unavailable; the text model is needed anyway
-        lab = make_labeler(store, name, cfg, noise, None)
-        text = TextEncoder.load(cfg.get("text_encoder"))
-    else:
-        text = TextEncoder.load(cfg.get("text_encoder"))
-        lab = make_labeler(store, name, cfg, noise, text)
+    text = TextEncoder.load(cfg.get("text_encoder"))
+    lab = kind.create(store, cfg, noise, text)
     positions = list(range(0, len(store), stride))[: int(max_frames) if max_frames else None]
     kf_record: dict[str, Any] = {"mode": kf_mode, "candidates": len(positions)}
     if kf_mode == "auto":

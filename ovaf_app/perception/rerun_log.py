@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rerun_tree as tree
+from ..errors import OvafError
 from ..scene.model import Frame
 from ..scene.store import SceneStore
 from .base import FrameLabels

@@ -5,8 +5,13 @@ import cv2
 import numpy as np
 
 from ..query.result import QueryResult
+from ..registry import Registry
 
-MODES = ("rgb", "highlight", "heatmap")
+# Point colour modes of renders and the GUI; the help text is the GUI's label.
+COLOR_MODES: Registry = Registry("colour mode")
+COLOR_MODES.register("highlight", "highlight", "Highlight")
+COLOR_MODES.register("heatmap", "heatmap", "Similarity heatmap")
+COLOR_MODES.register("rgb", "rgb", "RGB")
 HIGHLIGHT_RGB = np.array([255, 90, 0], np.uint8)     # selected points: saturated orange
 TARGET_RGB = np.array([0, 200, 255], np.uint8)       # grasp-target arrows/frames: cyan, far from the highlight hue
 BACKGROUND_RGB = np.array([28, 30, 34], np.uint8)
@@ -47,8 +52,8 @@ def point_colors(rgb: np.ndarray, result: QueryResult | None, mode: str = "highl
     highlight: the result's selected points (or, with `threshold`, points scoring above it) in HIGHLIGHT_RGB,
     every other point dimmed; heatmap: all points by score; rgb (or no result): the captured colours.
     """
-    if mode not in MODES:
-        raise ValueError(f"colour mode {mode!r} not in {MODES}")
+    if mode not in COLOR_MODES:
+        raise ValueError(f"colour mode {mode!r} not in {COLOR_MODES.names()}")
     if result is None or mode == "rgb":
         return np.asarray(rgb, np.uint8)
     if mode == "heatmap":

@@ -4,9 +4,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..query.result import GraspTarget, QueryResult
+from ..registry import Registry
 from .colors import TARGET_RGB, srgb_to_linear
 
-TARGET_STYLES = ("gripper", "arrows", "frames", "none")
+# Grasp-target glyphs of renders and the GUI; the help text is the GUI's label.
+TARGET_STYLES: Registry = Registry("target style")
+TARGET_STYLES.register("gripper", "gripper", "Gripper")
+TARGET_STYLES.register("arrows", "arrows", "Arrows")
+TARGET_STYLES.register("frames", "frames", "Frames")
+TARGET_STYLES.register("none", "none", "Hidden")
 
 
 def cloud_geometry(xyz: np.ndarray, colors_u8: np.ndarray):
@@ -33,7 +39,7 @@ def target_meshes(result: QueryResult | None, style: str = "arrows", max_targets
     if result is None or style == "none":
         return []
     if style not in TARGET_STYLES:
-        raise ValueError(f"target style {style!r} not in {TARGET_STYLES}")
+        raise ValueError(f"target style {style!r} not in {TARGET_STYLES.names()}")
     length = glyph_length(result)
     meshes = []
     for t in result.targets[:max_targets]:

@@ -1,24 +1,29 @@
 """Capture readers: one module per format, each `detect(path) -> bool` and `read(path, stride, max_frames) -> Scene`.
 
 `ingest_capture` picks the reader (auto-detection or by name) and writes the scene folder. Readers return
-lazily loaded frames (zero-argument loaders), so memory stays flat however long the capture is.
+lazily loaded frames (zero-argument loaders), so memory stays flat however long the capture is. A new format
+is one module here plus one `READERS.register` line (auto-detection tries them in registration order).
 """
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 from ...errors import InputError
+from ...registry import Registry
 from ..fusion import FusionConfig
 from ..model import Scene
 
-READERS = ("record3d", "scannet", "sevenscenes", "scenefun3d")
+READERS: Registry = Registry("capture format")
+READERS.register("record3d", f"{__name__}.record3d:", "Record3D .r3d export (iPad/iPhone LiDAR) or its folder")
+READERS.register("scannet", f"{__name__}.scannet:", "ScanNet exported frames (color/, depth/, pose/, intrinsic/)")
+READERS.register("sevenscenes", f"{__name__}.sevenscenes:", "7-Scenes / TUM-style frame folders")
+READERS.register("scenefun3d", f"{__name__}.scenefun3d:", "a SceneFun3D visit in the toolkit's asset layout")
 
 
 def _reader(name: str):
     if name not in READERS:
         raise InputError(name, f"unknown capture format (expected one of: {', '.join(READERS)})")
-    return importlib.import_module(f"{__name__}.{name}")
+    return READERS.get(name)
 
 
 def detect_format(src: Path) -> str:
