@@ -12,6 +12,7 @@ from ovaf_app.errors import InputError
 from ovaf_app.field.features import FeatureCache, features_path_for, map_safetensors
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import prepared
+from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 
 TEXTS = ["open the fridge", "press the light switch"]
@@ -56,8 +57,9 @@ def test_mapped_engine_answers_as_loaded(scene_field):
         assert np.array_equal(a.scores, b.scores) and np.array_equal(a.selected, b.selected)
         assert [r.point_indices.tolist() for r in a.regions] == [r.point_indices.tolist() for r in b.regions]
     # Other engine options are blended in memory or prepared for their own key, with the same answers.
-    for kw in ({"smoothing": 0.0}, {"observed": 0.0}, {"observed": 0.3}):
-        x, y = QueryEngine(store, field, mmap=False, **kw).run(TEXTS[:1]), QueryEngine(store, field, mmap=True, **kw).run(TEXTS[:1])
+    for kw in ({"segment_alpha": 0.0}, {"observed_weight": 0.0}, {"observed_weight": 0.3}):
+        x = QueryEngine(store, field, QueryConfig(**kw), mmap=False).run(TEXTS[:1])
+        y = QueryEngine(store, field, QueryConfig(**kw), mmap=True).run(TEXTS[:1])
         assert np.array_equal(x[0].scores, y[0].scores), kw
 
 

@@ -19,6 +19,7 @@ from ovaf_app.field.features import features_path_for
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import export
 from ovaf_app.perception.text import TextEncoder
+from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.regions import find_regions
@@ -249,7 +250,7 @@ def test_engine_oracle_end_to_end(oracle, engine):
 
 def test_engine_weights_and_single_head(oracle):
     store, cache, _ = oracle
-    only_aff = QueryEngine.from_cache(store, cache, weights={"visual": 0.0})
+    only_aff = QueryEngine.from_cache(store, cache, QueryConfig(visual_weight=0.0))
     assert list(only_aff.weights) == ["affordance"]
     r = only_aff.run(["pull the handle of the refrigerator"])[0]
     np.testing.assert_allclose(r.scores, r.head_scores["affordance"], atol=1e-6)
@@ -270,7 +271,7 @@ def test_engine_averages_the_field_with_its_stored_observations(oracle):
     _, field_only, _ = QueryEngine.from_cache(store, cache).scores(texts)
     _, observed_only, _ = QueryEngine.from_cache(store, obs).scores(texts)
     for w in (0.0, 0.3, 1.0):
-        eng = QueryEngine.from_cache(store, both, observed=w)
+        eng = QueryEngine.from_cache(store, both, QueryConfig(observed_weight=w))
         for batch in (texts[:1], texts[:2], texts):              # the kernel (1-2 queries) and torch's GEMM
             _, heads, _ = eng.scores(batch)
             for h in ("visual", "affordance"):
@@ -279,8 +280,8 @@ def test_engine_averages_the_field_with_its_stored_observations(oracle):
     res = QueryEngine.from_cache(store, both).run(texts[:1])[0]   # naming regions works on the wider rows too
     assert res.regions and res.regions[0].target.affordance
     assert set(QueryEngine.from_cache(store, both).cache.heads) == {"visual", "affordance"}
-    with pytest.raises(OvafError, match="observation weight"):
-        QueryEngine.from_cache(store, both, observed=1.5)
+    with pytest.raises(OvafError, match="observed_weight must be in 0..1"):
+        QueryEngine.from_cache(store, both, QueryConfig(observed_weight=1.5))
 
 
 def test_engine_scores_equal_with_and_without_the_compiled_mat_vec(oracle):

@@ -8,6 +8,7 @@ import torch
 
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.perception.text import TextEncoder
+from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.scene.segments import (SegmentConfig, compute_segments, ensure_segments, segments_path,
                                      smooth_coefficients)
@@ -183,7 +184,7 @@ def test_ensure_segments_caches_per_scene(scene):
 def test_engine_applies_the_segment_prior_without_touching_the_callers_cache(scene):
     store, cache = scene
     before = {h: hf.coef.clone() for h, hf in cache.heads.items()}
-    plain = QueryEngine.from_cache(store, cache, smoothing=0)
+    plain = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0.0))
     smooth = QueryEngine.from_cache(store, cache)
     for h, hf in cache.heads.items():
         assert torch.equal(hf.coef, before[h])

@@ -17,6 +17,8 @@ from ..errors import InputError, OvafError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", nargs="?", help="scene folder with ground truth (labels.json + part_ids.npy)")
     p.add_argument("--field", help="trained field (.ovaf) of the scene")
+    p.add_argument("--config", metavar="FILE.toml", help="project file whose [query] table sets the engine "
+                   "(default: the one saved beside the field, FIELD.config.toml)")
     p.add_argument("--queries", metavar="FILE", help="queries JSON like the scene's queries.json (default: that file)")
     p.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
     p.add_argument("--report", metavar="OUT.html", help="write a self-contained HTML page: per query its picture, "
@@ -130,9 +132,10 @@ def run(args: argparse.Namespace) -> int:
             return 0
 
     from ..eval.metrics import evaluate
+    from ..config import query_config_for
     from ..query.engine import QueryEngine
 
-    engine = QueryEngine(store, Path(args.field))
+    engine = QueryEngine(store, Path(args.field), query_config_for(args.field, args.config))
     results = engine.run([q["text"] for q in queries], threshold=args.threshold, top_k=args.top_k)
     if args.scenefun3d_submission:
         from ..eval.scenefun3d import write_submission

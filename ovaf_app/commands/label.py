@@ -11,9 +11,10 @@ from ..perception.keyframes import MODES as KEYFRAME_MODES
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="scene folder (from `ovaf ingest`)")
-    p.add_argument("--labeler", choices=LABELER_CHOICES, default="auto",
+    p.add_argument("--labeler", choices=LABELER_CHOICES, default=None,
                    help="auto: annotations when the scene has ground truth (labels.json + part_ids.npy), else models")
-    p.add_argument("--config", metavar="FILE", help="perception config (JSON or TOML)")
+    p.add_argument("--config", metavar="FILE", help="labeller settings (JSON or TOML), or a project file "
+                   "(its [label] table and [label.<labeller>] settings)")
     p.add_argument("--noise", type=float, default=None,
                    help="simulated-perception noise scale of the annotations labeller (0 clean, 1 default, 2 harsh)")
     p.add_argument("--keyframes", choices=KEYFRAME_MODES, default=None,
@@ -24,21 +25,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..perception.pipeline import cache_path, ensure_labels, load_config, save_label_settings
+    from ..perception.pipeline import cache_path, ensure_labels, label_request, save_label_settings
     from ..scene.store import SceneStore
 
     if args.noise is not None and not args.noise >= 0:
         raise OvafError("--noise must be >= 0")
     store = SceneStore(args.scene)
-    config = load_config(args.config)
+    request = label_request(store, args.config, args.labeler, args.noise, args.keyframes)
     if args.rerun:
         from ..io_utils import check_apart, check_writable
 
         check_writable(args.rerun, args.force)  # before any labelling
         check_apart([args.rerun], [args.scene, args.config])
-    ls = ensure_labels(store, labeler=args.labeler, config=config, noise=args.noise, progress=not args.quiet,
-                       rerun_path=args.rerun, force=args.force, keyframes=args.keyframes)
-    save_label_settings(store, args.labeler, config, args.noise, args.keyframes)  # `train` labels the same way
+    ls = ensure_labels(store, **request, progress=not args.quiet, rerun_path=args.rerun, force=args.force)
+    save_label_settings(store, **request)  # `train` labels the same way
     frames = len({d["frame"] for d in ls.detections})
     objects = Counter(d["object"] for d in ls.detections)
     n_aff = len(ls.aff_texts) - 1

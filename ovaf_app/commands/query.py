@@ -17,6 +17,8 @@ from ..errors import OvafError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="scene folder (from `ovaf ingest`)")
     p.add_argument("--field", required=True, help="trained field (.ovaf; its feature cache lies beside it)")
+    p.add_argument("--config", metavar="FILE.toml", help="project file whose [query] table sets the engine "
+                   "(default: the one saved beside the field, FIELD.config.toml)")
     p.add_argument("--text", action="append", required=True, metavar="TEXT",
                    help="instruction, e.g. \"open the fridge\" (repeat for several; processed as a batch)")
     g = p.add_mutually_exclusive_group()
@@ -85,9 +87,10 @@ def run(args: argparse.Namespace) -> int:
     store = SceneStore(args.scene)
 
     from ..query import export
+    from ..config import query_config_for
     from ..query.engine import QueryEngine
 
-    engine = QueryEngine(store, Path(args.field))
+    engine = QueryEngine(store, Path(args.field), query_config_for(args.field, args.config))
     results = engine.run(texts, threshold=args.threshold, top_k=args.top_k)
     for i, res in enumerate(results):
         best = res.targets[0] if res.targets else None

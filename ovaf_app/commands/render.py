@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inset (default): with --text and --view auto, the room's overview with the answer framed and "
                         "labelled, and a close-up inset; single: the view alone")
     p.add_argument("--threshold", type=float, help="manual similarity threshold (default: histogram peak)")
+    p.add_argument("--config", metavar="FILE.toml", help="project file whose [query] table sets the engine "
+                   "(default: the one saved beside the field, FIELD.config.toml)")
     p.add_argument("--point-size", type=float, help="point size in pixels (default: from the image height)")
     p.add_argument("--no-legend", action="store_true", help="omit the legend")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also log cloud, scores, regions and targets to a Rerun file")
@@ -76,9 +78,11 @@ def run(args: argparse.Namespace) -> int:
     offscreen.import_open3d()  # ~2.5 s of imports, also in parallel with the probe
     result = None
     if args.text is not None:
+        from ..config import query_config_for
         from ..query.engine import QueryEngine
 
-        result = QueryEngine(store, Path(args.field)).run([args.text], threshold=args.threshold)[0]
+        engine = QueryEngine(store, Path(args.field), query_config_for(args.field, args.config))
+        result = engine.run([args.text], threshold=args.threshold)[0]
     offscreen.probe_egl()  # one line, nothing written, when headless rendering is unavailable
     if result is not None:
         print(f"{result.query!r}: threshold {result.threshold:.3f} ({result.mode}), {len(result.selected)} points, "

@@ -47,9 +47,10 @@ from .metrics import evaluate
 
 BASELINES = ("fusion", "object_level")
 # Query-engine ablations: method -> (the method whose features it queries, QueryEngine arguments).
-ENGINE_ABLATIONS = {"field_only": ("full", {"observed": 0.0}), "no_segment_prior": ("full", {"smoothing": 0.0}),
-                    "field_only_no_segment_prior": ("full", {"observed": 0.0, "smoothing": 0.0}),
-                    "fusion_no_segment_prior": ("fusion", {"smoothing": 0.0})}
+ENGINE_ABLATIONS = {"field_only": ("full", {"observed_weight": 0.0}),
+                    "no_segment_prior": ("full", {"segment_alpha": 0.0}),
+                    "field_only_no_segment_prior": ("full", {"observed_weight": 0.0, "segment_alpha": 0.0}),
+                    "fusion_no_segment_prior": ("fusion", {"segment_alpha": 0.0})}
 METHODS = (VARIANTS.names() + ("field_only", "no_segment_prior", "field_only_no_segment_prior") + BASELINES
            + ("fusion_no_segment_prior",))
 # The lead over the fusion baseline, four ways: (name, method, baseline). The baseline as the issue and the
@@ -145,6 +146,7 @@ def evaluate_engine(engine, store: SceneStore, queries: list[dict]) -> tuple[dic
 def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[float, ...], progress: bool,
               methods: tuple[str, ...] = METHODS, seeds: int = 1) -> dict[str, Any]:
     from ..perception.pipeline import ensure_labels
+    from ..query.config import QueryConfig
     from ..query.engine import QueryEngine
     from .baselines import fusion_cache
 
@@ -161,14 +163,14 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
     def engine(m: str, **options):
         if m in VARIANTS:
             fp = ensure_field(store, labels, fields / f"{kind}-{preset}-{m}.ovaf", m, preset, progress)
-            return QueryEngine(store, fp, **options)
+            return QueryEngine(store, fp, QueryConfig(**options))
         if m in ENGINE_ABLATIONS:
             base, opts = ENGINE_ABLATIONS[m]
             return engine(base, **opts)
         only = m == "object_level"
         if only not in fusions:
             fusions[only] = fusion_cache(store, labels, object_only=only)
-        return QueryEngine.from_cache(store, fusions[only], **options)
+        return QueryEngine.from_cache(store, fusions[only], QueryConfig(**options))
 
     for m in methods:
         t0 = time.perf_counter()
@@ -195,7 +197,7 @@ def run_scene(kind: str, cache: Path | None, preset: str, noise_levels: tuple[fl
         fused = fusion_cache(store, labels_n)
         for m in ("fusion", "fusion_no_segment_prior"):
             options = ENGINE_ABLATIONS[m][1] if m in ENGINE_ABLATIONS else {}
-            row[m] = evaluate_engine(QueryEngine.from_cache(store, fused, **options), store, queries)[0]["mIoU"]
+            row[m] = evaluate_engine(QueryEngine.from_cache(store, fused, QueryConfig(**options)), store, queries)[0]["mIoU"]
         curve.append(row)
         _log(f"{kind}: noise {level:g}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k != "noise"), progress)
     out["noise_curve"] = curve
@@ -283,6 +285,7 @@ def run_layout_seeds(kind: str, cache: Path | None, preset: str, seeds: tuple[in
     Fields are cached as <kind>-seed<N>-<preset>-full.ovaf in the benchmark's field folder.
     """
     from ..perception.pipeline import ensure_labels
+    from ..query.config import QueryConfig
     from ..query.engine import QueryEngine
     from .baselines import fusion_cache
 
@@ -299,10 +302,10 @@ def run_layout_seeds(kind: str, cache: Path | None, preset: str, seeds: tuple[in
             if base in VARIANTS:
                 fp = ensure_field(store, labels, fields / f"{kind}-seed{seed}-{preset}-{base}.ovaf", base, preset,
                                   progress)
-                eng = QueryEngine(store, fp, **opts)
+                eng = QueryEngine(store, fp, QueryConfig(**opts))
             else:
                 fused = fused if fused is not None else fusion_cache(store, labels)
-                eng = QueryEngine.from_cache(store, fused, **opts)
+                eng = QueryEngine.from_cache(store, fused, QueryConfig(**opts))
             metrics = evaluate_engine(eng, store, queries)[0]
             row["methods"][m] = {k: metrics[k] for k in ("mIoU", "mPrec", "mRec", "accuracy", "target_accuracy",
                                                          "n_queries") if k in metrics}

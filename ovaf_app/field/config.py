@@ -164,8 +164,10 @@ class FieldConfig:
     @staticmethod
     def from_file(path: str | Path, preset: str | None = None) -> "FieldConfig":
         p = Path(path)
+        from ..config import is_project
+
         data = read_config_file(p, "field config")
-        data = data.get("field", data) if isinstance(data.get("field"), dict) else data
+        data = dict(data.get("field") or {}) if is_project(data) else data
         return FieldConfig.from_dict(data, p, preset)
 
 

@@ -29,6 +29,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError
+from ..config import saved_config_path
 from ..io_utils import staged_outputs
 from ..runtime import frozen_gc, keep_freed_memory
 from ..perception.labelset import LabelSet
@@ -257,8 +258,10 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | None = None, device: str = "auto",
-                progress: bool = True, resume: bool = False, eval_callback: EvalCallback | None = None) -> Path:
-    """Train a field on `labels`, write `out` (.ovaf) and its FeatureCache beside it; returns `out`."""
+                progress: bool = True, resume: bool = False, eval_callback: EvalCallback | None = None,
+                saved_config: str | None = None) -> Path:
+    """Train a field on `labels`, write `out` (.ovaf) and its FeatureCache beside it; returns `out`.
+    `saved_config`: the TOML text of the configuration that produced it, written to FIELD.config.toml with them."""
     cfg = config or FieldConfig.preset("default")
     out = Path(out)
     labels.validate(out)
@@ -344,10 +347,13 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     # field alone); the eval callback sees the field alone at every step, the last one included.
     # The cache and the field are renamed into place together (io_utils.staged_outputs), so a field always has
     # its own cache, even when two trainings of one path finish at once.
-    with staged_outputs([features_path_for(out), out]) as (feats_tmp, field_tmp):
+    finals = [features_path_for(out), out] + ([saved_config_path(out)] if saved_config is not None else [])
+    with staged_outputs(finals) as staged:
         FeatureCache({**cache.heads, **{observed_name(h): hf for h, hf in observed.items()}},
-                     {**cache.meta, "observed": list(model.heads)}).save(feats_tmp)
-        save_field(field_tmp, model, meta)
+                     {**cache.meta, "observed": list(model.heads)}).save(staged[0])
+        save_field(staged[1], model, meta)
+        if saved_config is not None:
+            staged[2].write_text(saved_config)
     if eval_callback is not None and st["step"] % cfg.eval_every != 0:
         eval_callback(st["step"], st["seconds"], cache)
     ckpt.unlink(missing_ok=True)

@@ -45,12 +45,23 @@ def resolve_labeler_name(store: SceneStore, labeler: str) -> str:
     return labeler
 
 
-def load_config(path: str | Path | None) -> dict[str, Any]:
-    """A perception config file (JSON or TOML); a "perception" table inside it is used when present."""
-    if not path:
-        return {}
-    data = read_config_file(path, "perception config")
-    return dict(data["perception"] if isinstance(data.get("perception"), dict) else data)
+def label_request(store: SceneStore, path: str | Path | None, labeler: str | None = None,
+                  noise: float | None = None, keyframes: str | None = None) -> dict[str, Any]:
+    """ensure_labels keyword arguments {"labeler", "config", "noise", "keyframes"} of a `--config FILE` and the
+    command-line flags (which win). A project file (ovaf_app/config.py) gives its [label] request and the
+    resolved labeller's settings; any other file is the labeller's settings (a "perception" table inside it
+    is used when present)."""
+    from ..config import ProjectConfig, is_project
+
+    data = read_config_file(path, "perception config") if path else {}
+    if is_project(data):
+        project = ProjectConfig.from_mapping(data, str(path))
+        req = project.label_request()
+        name = resolve_labeler_name(store, labeler or req["labeler"] or "auto")
+        return {"labeler": name, "config": project.labeler_settings(name),
+                "noise": noise if noise is not None else req["noise"], "keyframes": keyframes or req["keyframes"]}
+    config = dict(data["perception"] if isinstance(data.get("perception"), dict) else data)
+    return {"labeler": labeler or "auto", "config": config, "noise": noise, "keyframes": keyframes}
 
 
 def _keyframe_options(cfg: dict[str, Any], keyframes: str | None):

@@ -4,23 +4,21 @@ Scores (paper eq. 6, per head): cosine between the encoded instruction and each 
   affordance head: Sentence-BERT embedding of the instruction (the cache's "text_encoder");
   visual head: CLIP text embedding when the cache's "visual_encoder" is "clip:<model>", or the text
   encoder named after "text:" (the documented substitute when no CLIP model is used).
-Combined score = weighted mean of the heads' cosines, weights `HEAD_WEIGHTS` (visual 1 : affordance 2,
-the reference's 5 : 10) or the `weights` argument; a cache/variant with one head uses that head alone.
-All instructions of a call are encoded and scored together (one pass over the feature matrix).
+Combined score = weighted mean of the heads' cosines (QueryConfig's head weights); a cache or variant with
+one head uses that head alone. All instructions of a call are encoded and scored together (one pass over the
+feature matrix).
 
 Observations (load time, once): a cache written by training also holds the labels' own per-point mean
 embeddings (field/observed.py, the training-free fusion). Each head's score is then (1 - w) * the field's
-cosine + w * the observations' cosine, w = `OBSERVED_WEIGHT` (`observed` argument; 0 = the field alone). The
-two err differently (the field smooths and fills in, the observations are exact where the cameras looked),
-and the average is steadier than either: four seeds, kitchen / lab accuracy 0.84-0.86 / 0.78-0.86 for the
-field alone, 0.86-0.89 / 0.86 averaged. At load the two coefficient blocks of a head are concatenated, with
-the weights folded into the query vector, so a query is still one mat-vec per head (of twice the width).
+cosine + w * the observations' cosine, w = QueryConfig.observed_weight (0 = the field alone). At load the two
+coefficient blocks of a head are concatenated, with the weights folded into the query vector, so a query is
+still one mat-vec per head (of twice the width).
 
 Segment prior (load time, once): the cached per-point features are blended with the mean feature of the
 point's geometric segment (scene/segments.py: normal-, colour- and gap-bounded superpoints, cached per
-scene), f' = normalise(alpha f_segment + (1 - alpha) f), alpha = `SEGMENT_ALPHA` (`smoothing` argument;
-0 disables it). Label noise averages out within a surface patch while a handle, whose faces are cut from
-its door by creases and colour, keeps its own feature. Queries cost nothing extra.
+scene), f' = normalise(alpha f_segment + (1 - alpha) f), alpha = QueryConfig.segment_alpha (0 disables it).
+Label noise averages out within a surface patch while a handle, cut from its door by creases and colour,
+keeps its own feature. Queries cost nothing extra.
 """
 from __future__ import annotations
 
@@ -45,24 +43,19 @@ from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .regions import find_regions
 from .result import QueryResult
-from .threshold import ThresholdConfig, select
+from .config import QueryConfig
+from .threshold import select
 
-HEAD_WEIGHTS = {"visual": 1.0, "affordance": 2.0}
-SEGMENT_ALPHA = 0.8  # fusion baseline, kitchen / lab: 0.7-0.9 all help (+15-25 mIoU); 0.8 best on both
-OBSERVED_WEIGHT = 0.5  # the observations' share of each head's score (an even average; not tuned)
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
-KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM is faster for more
-#                            (200k points, 8 queries: 16 vs 7 ms: the kernel sums each row's lanes per query)
-MAX_REGIONS = 10  # regions (each with a grasp target) kept per query, best first
+KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM beyond (DECISIONS.md)
 
 
 @contextlib.contextmanager
 def _single_thread(enabled: bool) -> Iterator[None]:
-    """Score a few queries on one thread. On an idle 2-core machine two threads are ~1.7x faster (encode 9 vs
-    15 ms, 2M mat-vec 16 vs 30 ms), but as soon as any other process competes for a core the second OpenMP
-    thread's barriers cost 4-50x (measured at load 1.5-3: encode 500 ms vs 25 ms, 200k mat-vec 86 vs 9 ms).
-    One thread bounds the worst case; the latency goals hold with it (query/bench.py)."""
+    """Score a few queries on one thread: a second OpenMP thread gains little on an idle machine and costs many
+    times more as soon as another process competes for a core (docs/DECISIONS.md, query threads); the latency
+    goals hold with one."""
     if not enabled or torch.get_num_threads() == 1:
         yield
         return
@@ -113,12 +106,15 @@ def validate_texts(texts: Sequence[str]) -> list[str]:
 class QueryEngine:
     """Answers instructions on one scene from its field's feature cache (the network is never run)."""
 
-    def __init__(self, store: SceneStore, field_path: str | Path, weights: dict[str, float] | None = None,
-                 threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
-                 observed: float | None = None, mmap: bool | None = None):
-        """`mmap`: map the feature cache and keep the load-time blending in a file beside it (query/prepared.py)
+    def __init__(self, store: SceneStore, field_path: str | Path, config: QueryConfig | None = None,
+                 mmap: bool | None = None):
+        """`config`: default the [query] table saved beside the field (FIELD.config.toml), else QueryConfig().
+        `mmap`: map the feature cache and keep the load-time blending in a file beside it (query/prepared.py)
         instead of reading and blending it in memory; default: for caches of at least MMAP_MIN_BYTES."""
+        from ..config import query_config_for
+
         field_path = Path(field_path)
+        config = config or query_config_for(field_path)
         # The header is read (and the file's extent checked) although queries use only the feature cache, so a
         # truncated or foreign field file is refused rather than answered from whatever cache sits beside it.
         check_compatible(field_path, read_field_meta(field_path), scene_fingerprint=store.fingerprint)
@@ -126,20 +122,16 @@ class QueryEngine:
         if mmap is None:
             mmap = fpath.is_file() and fpath.stat().st_size >= prepared.MMAP_MIN_BYTES
         cache = FeatureCache.load(fpath, mmap=bool(mmap))
-        self._init(store, cache, fpath, weights, threshold_config, smoothing, observed,
-                   prepared_from=fpath if mmap else None)
+        self._init(store, cache, fpath, config, prepared_from=fpath if mmap else None)
 
     @classmethod
-    def from_cache(cls, store: SceneStore, cache: FeatureCache, weights: dict[str, float] | None = None,
-                   threshold_config: ThresholdConfig | None = None, smoothing: float | None = None,
-                   observed: float | None = None) -> "QueryEngine":
+    def from_cache(cls, store: SceneStore, cache: FeatureCache, config: QueryConfig | None = None) -> "QueryEngine":
         """An engine on an in-memory cache (the cache itself is not modified by the segment prior)."""
         eng = cls.__new__(cls)
-        eng._init(store, cache, "feature cache", weights, threshold_config, smoothing, observed)
+        eng._init(store, cache, "feature cache", config or QueryConfig())
         return eng
 
-    def _init(self, store: SceneStore, cache: FeatureCache, where: Any, weights: dict[str, float] | None,
-              threshold_config: ThresholdConfig | None, smoothing: float | None, observed: float | None,
+    def _init(self, store: SceneStore, cache: FeatureCache, where: Any, config: QueryConfig,
               prepared_from: Path | None = None) -> None:
         fp = cache.meta.get("scene_fingerprint")
         if fp != store.fingerprint:
@@ -148,12 +140,9 @@ class QueryEngine:
         cloud = store.cloud()
         if cache.num_points != len(cloud):
             raise InputError(where, f"has {cache.num_points} points, scene cloud has {len(cloud)}")
-        self.smoothing = SEGMENT_ALPHA if smoothing is None else float(smoothing)
-        if not 0.0 <= self.smoothing <= 1.0:
-            raise OvafError(f"segment smoothing must be in 0..1, got {smoothing}")
-        self.observed = OBSERVED_WEIGHT if observed is None else float(observed)
-        if not 0.0 <= self.observed <= 1.0:
-            raise OvafError(f"observation weight must be in 0..1, got {observed}")
+        self.config = config
+        self.smoothing = float(config.segment_alpha)
+        self.observed = float(config.observed_weight)
         ready = self._prepared(store, cache, prepared_from) if prepared_from is not None else None
         if ready is not None:
             cache, self._column_weights = ready
@@ -168,7 +157,7 @@ class QueryEngine:
             cache, self._column_weights = _with_observations(cache, self.observed)
         self.store, self.cache = store, cache
         self.cloud = cloud
-        self.threshold_config = threshold_config or ThresholdConfig()
+        self.threshold_config = config.threshold
         variant = str(cache.meta.get("field_variant", "full"))
         heads = [h for h in ("visual", "affordance") if h in cache.heads]
         if variant == "visual_only" and "visual" in heads:
@@ -177,20 +166,19 @@ class QueryEngine:
             heads = ["affordance"]
         if not heads:
             raise InputError(where, f"has no usable heads (has {sorted(cache.heads)})")
-        w = {**HEAD_WEIGHTS, **(weights or {})}
+        w = config.head_weights
         self.weights = {h: float(w[h]) for h in heads if float(w.get(h, 0.0)) > 0} or {heads[0]: 1.0}
         self.text_encoder = TextEncoder.load(cache.meta.get("text_encoder"))
         self.visual_encoder = (load_visual_text_encoder(str(cache.meta.get("visual_encoder", "")), self.text_encoder)
                                if "visual" in self.weights else None)
         self.radius = max(3.0 * store.voxel, 0.015)
-        self.max_regions = MAX_REGIONS
+        self.max_regions = int(config.max_regions)
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = Knowledge.load()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
         # One or two instructions go through the compiled half-precision mat-vec (native/csrc/scores.cpp), which
-        # reads the coefficients at memory speed (200k points, both heads: 1.3 vs 7.3 ms for torch's float32
-        # sgemv). Batches, and builds without it or without F16C, use torch; small caches keep float32 copies
-        # for that, as torch's half mat-vec is bound by conversion (~3.5 GB/s) while sgemv reads at memory speed.
+        # reads the coefficients at memory speed. Batches, and builds without it or without F16C, use torch;
+        # small caches keep float32 copies for that, as torch's half mat-vec is bound by conversion.
         kern = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) else None
         fast = kern is not None and all(kern.half_matvec_vectorised(hf.coef.shape[1]) for hf in cache.heads.values())
         self._kernels = kern if fast else None

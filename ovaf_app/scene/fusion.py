@@ -23,15 +23,33 @@ _COLS = 13         # per-voxel sums: xyz(3) rgb(3) view(3) normal(3) count(1)
 
 @dataclass
 class FusionConfig:
-    voxel: float = 0.01          # metres
-    min_depth: float = 0.1       # metres
-    max_depth: float = 5.0       # metres
-    min_confidence: int = 2      # Record3D confidence to keep (0/1/2)
-    normal_radius_voxels: float = 3.0   # PCA normals: neighbourhood radius
-    normal_max_nn: int = 30             # PCA normals: max neighbours
-    normals: str = "depth"       # "depth" (per-frame vertex-map normals) or "pca" (Open3D on the fused cloud)
-    normal_window: int = 9       # depth normals: box-smoothing window (pixels, odd; halved on pooled frames)
-    pool: bool = True            # 2x2 pixel blocks on one surface become one sample when they fit in a voxel
+    """How frames become the scene's cloud (the `[fusion]` table of an ovaf TOML file)."""
+
+    voxel: float = 0.01
+    """Voxel edge of the fused cloud, metres."""
+    min_depth: float = 0.1
+    """Depth below this (metres) is dropped."""
+    max_depth: float = 5.0
+    """Depth beyond this (metres) is dropped."""
+    min_confidence: int = 2
+    """Record3D depth confidence to keep (0, 1, 2)."""
+    normal_radius_voxels: float = 3.0
+    """PCA normals: neighbourhood radius, in voxels."""
+    normal_max_nn: int = 30
+    """PCA normals: most neighbours."""
+    normals: str = "depth"
+    """"depth" (per-frame vertex-map normals) or "pca" (Open3D on the fused cloud)."""
+    normal_window: int = 9
+    """Depth normals: box-smoothing window (pixels, odd; halved on pooled frames)."""
+    pool: bool = True
+    """2x2 pixel blocks on one surface become one sample when they fit in a voxel."""
+
+    def __post_init__(self) -> None:
+        if not (self.voxel > 0 and 0 <= self.min_depth < self.max_depth):
+            raise ValueError(f"voxel must be > 0 and 0 <= min_depth < max_depth (got voxel {self.voxel}, "
+                             f"depth {self.min_depth}..{self.max_depth})")
+        if self.normals not in ("depth", "pca"):
+            raise ValueError(f"normals must be 'depth' or 'pca', not {self.normals!r}")
 
 
 def _valid_mask(frame: Frame, cfg: FusionConfig, depth: np.ndarray, pixel_stride: int) -> np.ndarray:

@@ -6,6 +6,7 @@ is one module here plus one `READERS.register` line (auto-detection tries them i
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from ...errors import InputError
@@ -18,6 +19,24 @@ READERS.register("record3d", f"{__name__}.record3d:", "Record3D .r3d export (iPa
 READERS.register("scannet", f"{__name__}.scannet:", "ScanNet exported frames (color/, depth/, pose/, intrinsic/)")
 READERS.register("sevenscenes", f"{__name__}.sevenscenes:", "7-Scenes / TUM-style frame folders")
 READERS.register("scenefun3d", f"{__name__}.scenefun3d:", "a SceneFun3D visit in the toolkit's asset layout")
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    """Which capture frames are read (the `[ingest]` table of an ovaf TOML file)."""
+
+    format: str = "auto"
+    """Capture format (a READERS name), or "auto" to detect it."""
+    stride: int = 1
+    """Use every N-th frame."""
+    max_frames: int | None = None
+    """Read at most this many frames (after the stride)."""
+
+    def __post_init__(self) -> None:
+        if self.format != "auto" and self.format not in READERS:
+            raise ValueError(f"unknown capture format {self.format!r} (expected auto or one of: {', '.join(READERS)})")
+        if int(self.stride) < 1 or (self.max_frames is not None and int(self.max_frames) < 1):
+            raise ValueError("stride and max_frames must be >= 1")
 
 
 def _reader(name: str):

@@ -27,11 +27,11 @@ from ..model import Frame, Scene
 from .camera import camera_path, intrinsics
 from .labels import LABEL_RADIUS, label_points, part_table
 from .layout import KINDS, build_layout
-from .noise import NoiseConfig, drift_poses, noisy_colour, noisy_depth
+from .noise import CaptureNoise, drift_poses, noisy_colour, noisy_depth
 from .queries import build_queries
 from .render import Renderer
 
-__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "NoiseConfig", "KINDS", "DEFAULT_FRAMES",
+__all__ = ["generate_scene", "build_layout", "part_table", "Renderer", "CaptureNoise", "KINDS", "DEFAULT_FRAMES",
            "DEV_SEEDS", "TEST_SEEDS", "TEST_FAMILIES"]
 
 # The evaluation protocol, in one place. Dev seeds are the layouts the method may be tuned on (seed 0 is the
@@ -65,7 +65,7 @@ def _png(img: np.ndarray) -> bytes:
 
 def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConfig | None = None,
                    num_frames: int | None = None, width: int = 640, height: int = 480, progress: bool = True,
-                   noise: NoiseConfig | None = None, overwrite: bool = True) -> Path:
+                   noise: CaptureNoise | None = None, overwrite: bool = True) -> Path:
     """Render, fuse and write the synthetic scene `kind` (kitchen|lab|home) with layout `seed` to `out`."""
     from tqdm import tqdm
 
@@ -81,7 +81,7 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
     if n < 1 or width < 16 or height < 12:
         raise OvafError(f"synthetic scene needs >= 1 frame and >= 16x12 pixels (got {n} frames, {width}x{height})")
     fusion = fusion or FusionConfig()
-    noise = noise or NoiseConfig()
+    noise = noise or CaptureNoise()
     layout = build_layout(kind, seed)
     parts, piece_parts, objects = part_table(layout)
     renderer = Renderer(layout, piece_parts)

@@ -30,7 +30,7 @@ from .camera import camera_path, intrinsics
 from .inventory import SceneObject, mat
 from .labels import LABEL_RADIUS, label_points, part_table
 from .layout import KINDS, Layout, View, build_layout
-from .noise import NoiseConfig, drift_poses, noisy_colour, noisy_depth
+from .noise import CaptureNoise, drift_poses, noisy_colour, noisy_depth
 from .parts import box_between
 from .queries import build_queries
 
@@ -162,7 +162,7 @@ def floor_queries(parts: list[dict[str, Any]], objects_meta: list[dict[str, Any]
 
 def generate_floor(out: str | Path, rooms: int = 2, seed: int = 0, fusion: FusionConfig | None = None,
                    frames_per_room: int | None = None, width: int = 640, height: int = 480, progress: bool = True,
-                   noise: NoiseConfig | None = None) -> Path:
+                   noise: CaptureNoise | None = None) -> Path:
     """Render, fuse and write a floor of `rooms` rooms (seed `seed`) to `out`, with ground truth and queries.
     OVAF_SYNTHETIC_FRAMES (frames per room) and OVAF_SYNTHETIC_WIDTH apply as for the room families."""
     from tqdm import tqdm
@@ -177,7 +177,7 @@ def generate_floor(out: str | Path, rooms: int = 2, seed: int = 0, fusion: Fusio
     if per_room < 1 or width < 16 or height < 12:
         raise OvafError(f"a floor needs >= 1 frame per room and >= 16x12 pixels (got {per_room}, {width}x{height})")
     fusion = fusion or FusionConfig()
-    noise = noise or NoiseConfig()
+    noise = noise or CaptureNoise()
     layout, records, view_lights = floor_layout(seed, rooms)
     parts, piece_parts, objects_meta = part_table(layout)
     from .render import Renderer

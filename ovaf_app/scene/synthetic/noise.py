@@ -19,7 +19,7 @@ from .render import Render
 
 
 @dataclass(frozen=True)
-class NoiseConfig:
+class CaptureNoise:
     sigma_a: float = 0.0012          # metres, axial noise at 0.4 m
     sigma_b: float = 0.0019          # metres per m^2
     sigma_max: float = 0.05
@@ -42,7 +42,7 @@ def _to_mm(z: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(z * 1000.0), 0, 65535).astype(np.uint16)
 
 
-def noisy_depth(r: Render, rng: np.random.Generator, cfg: NoiseConfig) -> np.ndarray:
+def noisy_depth(r: Render, rng: np.random.Generator, cfg: CaptureNoise) -> np.ndarray:
     """Sensor depth (h,w) uint16 millimetres, 0 = invalid."""
     z = r.depth.astype(np.float32)
     valid = z > 0
@@ -92,7 +92,7 @@ def _vignette(h: int, w: int) -> np.ndarray:
     return (1 - 0.12 * (((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2)).astype(np.float32)
 
 
-def noisy_colour(r: Render, rng: np.random.Generator, cfg: NoiseConfig) -> np.ndarray:
+def noisy_colour(r: Render, rng: np.random.Generator, cfg: CaptureNoise) -> np.ndarray:
     """Sensor colour (h,w,3) uint8: exposure, vignetting, noise."""
     rgb = r.rgb
     if cfg.enabled:
@@ -101,7 +101,7 @@ def noisy_colour(r: Render, rng: np.random.Generator, cfg: NoiseConfig) -> np.nd
     return np.clip(np.rint(np.clip(rgb, 0, 1) * 255), 0, 255).astype(np.uint8)
 
 
-def drift_poses(poses: list[np.ndarray], rng: np.random.Generator, cfg: NoiseConfig) -> list[np.ndarray]:
+def drift_poses(poses: list[np.ndarray], rng: np.random.Generator, cfg: CaptureNoise) -> list[np.ndarray]:
     """The poses a tracker would report: slow drift plus per-frame jitter around the true poses."""
     n = len(poses)
     if not cfg.enabled or (cfg.pose_trans_m <= 0 and cfg.pose_rot_deg <= 0) or n == 0:

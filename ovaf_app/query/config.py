@@ -1,0 +1,65 @@
+"""The query engine's settings: how heads are weighed, how features are blended at load time, how the
+selection threshold is found and how many regions are kept. Read from the `[query]` table of an ovaf TOML
+file (`[query.threshold]` for the histogram rule); the defaults are the project's tuned settings
+(docs/DECISIONS.md says on what they were tuned).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Mapping
+
+from ..errors import OvafError
+from .threshold import ThresholdConfig
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    visual_weight: float = 1.0
+    """Weight of the visual head's cosine in the combined score (paper eq. 6)."""
+    affordance_weight: float = 2.0
+    """Weight of the affordance head's cosine (the reference's 5 : 10 against the visual head)."""
+    segment_alpha: float = 0.8
+    """Segment prior: f' = normalise(alpha f_segment + (1 - alpha) f) over each point's geometric segment,
+    in 0..1 (0 disables it)."""
+    observed_weight: float = 0.5
+    """Share of the labels' own per-point embeddings in each head's score, in 0..1 (0 = the field alone)."""
+    max_regions: int = 10
+    """Regions (each with a grasp target) kept per query, best first."""
+    threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
+    """The automatic threshold's histogram rule (query/threshold.py)."""
+
+    def __post_init__(self) -> None:
+        for name in ("segment_alpha", "observed_weight"):
+            v = getattr(self, name)
+            if not 0.0 <= float(v) <= 1.0:
+                raise OvafError(f"query config: {name} must be in 0..1, got {v}")
+        if self.visual_weight < 0 or self.affordance_weight < 0:
+            raise OvafError("query config: head weights must be >= 0")
+        if int(self.max_regions) < 1:
+            raise OvafError(f"query config: max_regions must be >= 1, got {self.max_regions}")
+
+    @property
+    def head_weights(self) -> dict[str, float]:
+        return {"visual": float(self.visual_weight), "affordance": float(self.affordance_weight)}
+
+    @staticmethod
+    def from_mapping(data: Mapping[str, Any] | None) -> "QueryConfig":
+        """A `[query]` table over the defaults; unknown keys are one-line errors."""
+        d = dict(data or {})
+        known = {f.name for f in fields(QueryConfig)}
+        if set(d) - known:
+            raise OvafError(f"query config: unknown keys {sorted(set(d) - known)} (known: {', '.join(sorted(known))})")
+        th = d.pop("threshold", None)
+        if th is not None:
+            tk = {f.name for f in fields(ThresholdConfig)}
+            if not isinstance(th, Mapping) or set(th) - tk:
+                bad = sorted(set(th) - tk) if isinstance(th, Mapping) else th
+                raise OvafError(f"query config: unknown threshold keys {bad} (known: {', '.join(sorted(tk))})")
+            d["threshold"] = replace(ThresholdConfig(), **th)
+        try:
+            return QueryConfig(**d)
+        except TypeError as exc:
+            raise OvafError(f"query config: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
