@@ -34,6 +34,10 @@ def is_project(data: Mapping[str, Any]) -> bool:
     return any(isinstance(data.get(s), dict) for s in SECTIONS)
 
 
+def is_project_file(path: str | Path) -> bool:
+    return is_project(read_config_file(path, "config"))
+
+
 @dataclass(frozen=True)
 class ProjectConfig:
     """A project file's stage tables (missing tables are empty: every stage has its defaults)."""
@@ -147,6 +151,18 @@ def saved_config_path(field_path: str | Path) -> Path:
     """FIELD.config.toml beside FIELD.ovaf."""
     p = Path(field_path)
     return p.with_name(p.stem + ".config.toml")
+
+
+def field_config_toml(store, labels, request: Mapping[str, Any], field, query, out: str | Path) -> str:
+    """FIELD.config.toml: the [label] request that made the field's labels (as the labels record it), its
+    [field] settings and the [query] table its queries answer with; `ovaf train SCENE --config` it to
+    reproduce the field."""
+    name = str(labels.meta.get("labeler") or request["labeler"])
+    label = {"labeler": name, "noise": request.get("noise"), "keyframes": request.get("keyframes"),
+             name: dict(request.get("config") or {})}
+    return to_toml({"label": label, "field": field.to_dict(), "query": query.to_dict()},
+                   header=f"The configuration that produced {Path(out).name} (scene {store.name}, fingerprint "
+                          f"{store.fingerprint}).\nQueries of this field read its [query] table.")
 
 
 # --- writing --------------------------------------------------------------------------------------

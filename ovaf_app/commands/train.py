@@ -53,25 +53,6 @@ def build_config(args: argparse.Namespace):
     return cfg.replace(**overrides) if overrides else cfg
 
 
-def _is_project(path: str) -> bool:
-    from ..config import is_project
-    from ..io_utils import read_config_file
-
-    return is_project(read_config_file(path, "config"))
-
-
-def produced_by(store, labels, settings: dict, cfg, query, out: Path) -> str:
-    """FIELD.config.toml: the project tables that reproduce this field (`ovaf train SCENE --config` it)."""
-    from ..config import to_toml
-
-    name = str(labels.meta.get("labeler") or settings["labeler"])
-    label = {"labeler": name, "noise": settings.get("noise"), "keyframes": settings.get("keyframes"),
-             name: dict(settings.get("config") or {})}
-    return to_toml({"label": label, "field": cfg.to_dict(), "query": query.to_dict()},
-                   header=f"The configuration that produced {out.name} (scene {store.name}, fingerprint "
-                          f"{store.fingerprint}).\nQueries of this field read its [query] table.")
-
-
 def busy_machine_hint() -> str | None:
     """A note when other work already keeps the cores busy and torch would use several threads: its
     thread barriers then wait on the other processes (2-thread training measured 20x slower than 1 thread
@@ -92,7 +73,7 @@ def busy_machine_hint() -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import ProjectConfig, saved_config_path
+    from ..config import field_config_toml, is_project_file, query_config_for, saved_config_path
     from ..field.features import features_path_for
     from ..field.train import train_field
     from ..query.config import QueryConfig
@@ -117,23 +98,16 @@ def run(args: argparse.Namespace) -> int:
     saved = saved_config_path(out)
     check_writable(saved, True)
     check_apart([out, feats, ckpt, saved], [args.scene, args.config])
-    from ..perception.pipeline import ensure_labels, label_request, load_label_settings
+    from ..perception.pipeline import ensure_labels, training_label_request
 
-    project = ProjectConfig.load(args.config) if args.config and _is_project(args.config) else None
-    if project is not None and (project.tables["label"] or args.labeler is not None):
-        settings = label_request(store, args.config, args.labeler, None, args.keyframes)
-    else:  # as the last `ovaf label` of the scene, unless --labeler says otherwise
-        settings = load_label_settings(store) if args.labeler is None else {"labeler": args.labeler}
-        settings = {"labeler": "auto", "config": {}, "noise": None, "keyframes": None, **settings}
-        if args.keyframes is not None:
-            settings["keyframes"] = args.keyframes
+    settings = training_label_request(store, args.config, args.labeler, args.keyframes)
     labels = ensure_labels(store, **settings, progress=not args.quiet)
-    query = project.query() if project is not None else QueryConfig()
+    query = query_config_for(None, args.config) if args.config and is_project_file(args.config) else QueryConfig()
     hint = busy_machine_hint()
     if hint and not args.quiet:
         print(hint, file=sys.stderr)
     train_field(store, labels, out, cfg, device=args.device, progress=not args.quiet, resume=args.resume,
-                saved_config=produced_by(store, labels, settings, cfg, query, out))
+                saved_config=field_config_toml(store, labels, settings, cfg, query, out))
     from ..field.io import read_field_meta
 
     meta = read_field_meta(out)

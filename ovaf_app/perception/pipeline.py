@@ -107,6 +107,23 @@ def save_label_settings(store: SceneStore, labeler: str, config: dict[str, Any],
     return path
 
 
+def training_label_request(store: SceneStore, config: str | Path | None = None, labeler: str | None = None,
+                           keyframes: str | None = None) -> dict[str, Any]:
+    """How `train` labels a scene (ensure_labels keyword arguments): the [label] table of a project file
+    `config` (or its settings for an explicit `labeler`); else as the last `ovaf label` of the scene recorded,
+    unless `labeler` names another; else "auto" with the defaults. `keyframes` wins over all of them."""
+    from ..config import ProjectConfig, is_project_file
+
+    project = ProjectConfig.load(config) if config and is_project_file(config) else None
+    if project is not None and (project.tables["label"] or labeler is not None):
+        return label_request(store, config, labeler, None, keyframes)
+    settings = load_label_settings(store) if labeler is None else {"labeler": labeler}
+    settings = {"labeler": "auto", "config": {}, "noise": None, "keyframes": None, **settings}
+    if keyframes is not None:
+        settings["keyframes"] = keyframes
+    return settings
+
+
 def load_label_settings(store: SceneStore) -> dict[str, Any]:
     """The recorded labelling request as ensure_labels keyword arguments ({} when `label` never ran)."""
     path = settings_path(store)
