@@ -2,12 +2,12 @@
 
 A training step allocates and frees the same few dozen MB of activations every time. glibc returns large
 freed blocks to the OS (mmap'd blocks, and a trimmed heap top), so the next step page-faults all of it in
-again: hundreds of faults a step, ~1.5 ms of a ~37 ms step on a 2-core VM. Raising the mmap and trim
+again, hundreds of faults a step. Raising the mmap and trim
 thresholds keeps that memory mapped; at most `trim_mb` of free heap is kept beyond what was used.
 
 Python's cyclic garbage collector runs every few hundred allocations of tracked objects, and a full
-collection walks every object in the process (~300k after importing torch, open3d and the app): autograd's
-per-step objects trigger such walks, ~1-3 ms a step on average. `frozen_gc()` moves the objects that exist
+collection walks every object in the process (hundreds of thousands after importing torch, open3d and the
+app), and autograd's per-step objects trigger such walks. `frozen_gc()` moves the objects that exist
 before the loop out of the collector's view for its duration (they are the long-lived ones: modules,
 tensors, the model) and puts them back after.
 """

@@ -55,8 +55,7 @@ def build_config(args: argparse.Namespace):
 
 def busy_machine_hint() -> str | None:
     """A note when other work already keeps the cores busy and torch would use several threads: its
-    thread barriers then wait on the other processes (2-thread training measured 20x slower than 1 thread
-    beside another busy process on a 2-core machine)."""
+    thread barriers then wait on the other processes."""
     import os
 
     import torch

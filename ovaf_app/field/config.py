@@ -26,74 +26,93 @@ VARIANTS.register("no_neighbourhood", "no_neighbourhood", "the centre token alon
 @dataclass(frozen=True)
 class FieldConfig:
     preset: str = "default"
+    """The preset these settings started from (PRESETS)."""
     variant: str = "full"
-    # Hash grid (resolutions are cells across each axis of the scene box).
+    """The ablation variant (VARIANTS)."""
     levels: int = 6
+    """Hash-grid levels (resolutions are cells across each axis of the scene box)."""
     features: int = 4
+    """Features per hash-grid level."""
     log2_table: int = 18
+    """log2 of each level's hash-table size."""
     base_resolution: int = 16
-    finest_resolution: int = 256  # 512 fits the label noise: kitchen mIoU 56.0 -> 57.8 at 256
-    #                               (re-checked with balanced sampling + decoding, seeds 0/1, kitchen / lab:
-    #                               512: 57.5 / 64.4, 256: 58.6 / 63.8)
-    # Spherical neighbourhood: K fixed offsets on a sphere of `radius` metres, encoded with the coarsest
-    # `neighbour_levels` levels (cells wider than ~radius/2 carry the neighbourhood context).
+    """Cells across the box at the coarsest level."""
+    finest_resolution: int = 256
+    """Cells across the box at the finest level (levels are spaced geometrically in between)."""
     radius: float = 0.1
+    """Spherical neighbourhood: K fixed offsets on a sphere of this radius (metres)."""
     neighbours: int = 4
+    """K, the neighbourhood offsets (0 or the no_neighbourhood variant: the centre token alone)."""
     neighbour_levels: int = 2
-    # Fusion and heads.
-    dim: int = 32            # token width
-    heads: int = 4           # attention heads
-    hidden: int = 64         # MLP width
-    # Losses: L = alpha * La + beta * Lv + heat_weight * MSE(heat head).
+    """The coarsest levels that encode the neighbourhood tokens (cells wider than ~radius/2 carry its context)."""
+    dim: int = 32
+    """Token width of the fusion."""
+    heads: int = 4
+    """Attention heads of the fusion."""
+    hidden: int = 64
+    """MLP width of the heads."""
     alpha: float = 1.0
+    """Weight of the affordance loss La in L = alpha La + beta Lv + heat_weight MSE(heat head)."""
     beta: float = 1.0
+    """Weight of the visual loss Lv."""
     heat_weight: float = 1.0
-    # True: training feeds the *label* heat to the heat embedding (teacher forcing), while queries feed the heat
-    # head's prediction; False (default): training feeds the (detached) prediction too, so the network never
-    # learns to lean on an input it will not get at query time. Seeds 0-3, kitchen / lab mIoU (sample_power 0.3,
-    # decoded): teacher 59.1 / 63.4 (accuracy 0.73 / 0.79), predicted 60.0 / 65.9 (0.78 / 0.81).
+    """Weight of the heat head's MSE."""
     teacher_heat: bool = False
-    # + align_weight * (alpha * mean w (1 - cos(f_a, T)) + beta * mean (1 - cos(f_i, T))): pulls the features onto
-    # their labels' text embeddings (queries are new texts); kitchen mIoU 37 -> 53 at 20 (5: 52, 60: 49).
+    """True: training feeds the label heat to the heat embedding (teacher forcing) while queries feed the heat
+    head's prediction; False: training feeds the detached prediction too, so the network never leans on an input
+    it will not get at query time."""
     align_weight: float = 20.0
-    symmetric: bool = True          # average point->label and label->point InfoNCE (as the reference)
-    visual_points: int = 1024       # points per batch that enter the visual loss (its cost grows with detections)
-    visual_merge_cos: float = 0.95  # detections with embeddings this similar count as one label (not negatives)
+    """Weight of align_weight * (alpha mean w (1 - cos(f_a, T)) + beta mean (1 - cos(f_i, T))), which pulls the
+    features onto their labels' text embeddings (queries are new texts)."""
+    symmetric: bool = True
+    """Average point->label and label->point InfoNCE (as the reference)."""
+    visual_points: int = 1024
+    """Points per batch that enter the visual loss (its cost grows with the detections)."""
+    visual_merge_cos: float = 0.95
+    """Detections with embeddings at least this similar count as one label (not as negatives)."""
     init_temperature: float = 0.07
-    # Query-time features = posterior mean of the training labels' embeddings under the field's own classifier
-    # softmax(s cos) (model.py); False: the raw head outputs. Seeds 0/1, kitchen / lab mIoU: raw 57.7 / 56.2,
-    # decoded 58.9 / 59.3 (sample_power 0).
+    """Initial InfoNCE temperature (the logit scale is learned)."""
     decode_labels: bool = True
-    # Decoding divides the classifier's confidence: posterior softmax(decode_scale * s cos) with the learned s.
-    # The training loss sees each batch's labels with the counts and masking of eq. 4, not the whole table
-    # at once, so its scale is slightly over-confident for the full-table posterior. Kitchen / lab mIoU
-    # (accuracy): 0.25: 56.5 / 65.2 (0.73 / 0.83), 0.5: 61.1 / 67.5 (0.77 / 0.86), 0.75: 61.1 / 68.2 (0.77 /
-    # 0.86), 1: 61.1 / 67.1 (0.77 / 0.83), 2: 60.0 / 67.2 (0.75 / 0.83).
+    """Query-time features = posterior mean of the training labels' embeddings under the field's own classifier
+    softmax(s cos) (model.py); False: the raw head outputs."""
     decode_scale: float = 0.75
+    """Decoding's posterior is softmax(decode_scale * s cos) with the learned s: training sees each batch's labels
+    with eq. 4's counts and masking, not the whole table, so its scale is over-confident for the full table."""
     max_logit_scale: float = 100.0
-    # Training.
+    """Upper bound of the learned logit scale s."""
     batch: int = 8192
-    # Batches draw point i with probability ~ count(label_i)^-sample_power (0 = uniform): a label's share of
-    # the batch ~ count^(1 - sample_power), so small parts (handles, switches, blades) are not swamped by door
-    # panels and table tops. Mean of seeds 0/1, kitchen / lab mIoU (with decode_labels): 0: 58.9 / 59.3,
-    # 0.3: 58.6 / 63.8; 0.5 (raw features): 57.5 / 60.8 vs 0: 57.7 / 56.2; 0.7: kitchen 52.8 (seed 0).
+    """Points per training step."""
     sample_power: float = 0.3
-    max_steps: int = 300     # sample kitchen: mIoU 49.5 / 54.3 / 57.8 at steps 100 / 200 / 300; 500 steps: no gain
-    #                          (again with sample_power 0.3 + decoding: 600 steps 58.4 / 63.4 vs 300: 58.6 / 63.8)
+    """Batches draw point i with probability ~ count(label_i)^-sample_power (0 = uniform): a label's share of the
+    batch ~ count^(1 - sample_power), so small parts are not swamped by door panels and table tops."""
+    max_steps: int = 300
+    """Training steps at most."""
     min_steps: int = 150
-    lr_grid: float = 3e-2   # 1e-2 / 2e-3 converged too slowly for 300 steps (mIoU 53 vs 56)
+    """Steps before the plateau rule may stop training."""
+    lr_grid: float = 3e-2
+    """Learning rate of the hash tables (sparse-row Adam)."""
     lr: float = 5e-3
+    """Learning rate of the networks."""
     weight_decay: float = 0.0
-    ema_decay: float = 0.0          # > 0: the field is the moving average of the weights (train.WeightAverage);
-    #                                 0.95, seeds 0-3 (teacher heat): kitchen 59.3 vs 59.1, lab 63.4 vs 63.4
+    """AdamW weight decay of the networks."""
+    ema_decay: float = 0.0
+    """> 0: the field is the moving average of the weights (train.WeightAverage)."""
     seed: int = 0
-    check_every: int = 50           # steps between plateau checks
-    patience: int = 4               # checks without relative improvement > plateau_tol stop training
+    """Seed of initialisation and batch sampling (training is deterministic per seed and build)."""
+    check_every: int = 50
+    """Steps between plateau checks."""
+    patience: int = 4
+    """Checks without a relative improvement > plateau_tol stop training."""
     plateau_tol: float = 0.01
+    """Relative loss improvement a plateau check needs."""
     checkpoint_every: int = 200
-    eval_every: int = 100           # steps between eval_callback calls (when one is given)
-    eval_batch: int = 32768         # points per no-grad batch when computing the feature cache
-    feature_rank: int = 32          # FeatureCache rank per head
+    """Steps between resumable checkpoints."""
+    eval_every: int = 100
+    """Steps between eval_callback calls (when one is given)."""
+    eval_batch: int = 32768
+    """Points per no-grad batch when computing the feature cache."""
+    feature_rank: int = 32
+    """FeatureCache rank per head."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

@@ -164,7 +164,7 @@ class AffordanceField(nn.Module):
         The posterior needs only the cosines to the label table, which come from the (N, hidden) trunk output
         (losses.linear_head_cosines); its mean embedding is linear in the table, so it is projected as
         post @ (table @ basis); the unit-normalisations before the projection are positive scalars that the
-        final one cancels. The cache pass of training runs ~2x faster this way; `features` stays the reference.
+        final one cancels. `features` stays the reference.
         """
         from .losses import linear_head_cosines
 

@@ -129,7 +129,7 @@ def build_model(cfg: FieldConfig, labels: LabelSet, bounds, device: str,
 def make_optimisers(model: AffordanceField, cfg: FieldConfig) -> list[torch.optim.Optimizer]:
     """SparseRowAdam (touched rows only) for the hash tables, Adam for everything else."""
     rest = [p for n, p in model.named_parameters() if n != "grid.table"]
-    # fused: one kernel for all ~40 small tensors (the foreach path spends ~1 ms a step on per-tensor dispatch)
+    # fused: one kernel for all the small tensors (the foreach path dispatches per tensor)
     fused = all(p.device.type in ("cpu", "cuda") for p in rest)
     return [SparseRowAdam([model.grid.table], lr=cfg.lr_grid),
             torch.optim.Adam(rest, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)]

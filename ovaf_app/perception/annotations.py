@@ -17,9 +17,6 @@ perception, so the field never sees clean 3D labels:
 DEFAULT_NOISE is the realistic level (`noise=1`); `noise` scales every rate and magnitude (0 = clean:
 exact masks and heatmaps equal to the part masks; 2 = harsh), and the CAM resolution is `14 / noise`.
 Output is deterministic per (seed, frame index), whatever frames are labelled or in which order.
-Measured on the sample kitchen (60 frames): noise 0 / 0.5 / 1 / 2 keep 100 / 94 / 89 / 77 % of the clean
-detections, and labelled region points lie on the named part 75 / 75 / 67 / 52 % of the time (the clean
-figure is bounded by depth noise and the ground truth's 1 cm point rule, not by the labeller).
 
 Visual embedding per detection: a CLIP crop embedding when config "clip" names a CLIP model (through
 ovaf_app.perception.models), else - the documented substitute - the text embedding of the detected

@@ -83,8 +83,7 @@ def config_hash(parts: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-# Label caches kept per scene, most recently used first: the benchmark's five noise levels and a few configs
-# (each is 5-8 MB on the sample scenes; entries of older keys used to pile up).
+# Label caches kept per scene, most recently used first: the benchmark's five noise levels and a few configs.
 LABEL_CACHE_KEEP = 8
 
 

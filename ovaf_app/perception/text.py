@@ -8,14 +8,13 @@ batches (a call that adds `FLUSH_EVERY` or more, every `FLUSH_EVERY` single quer
 the whole file per typed query made each new query cost O(cache size).
 
 Every text is encoded alone, through the tokenizer and transformer directly, mean-pooled as the model's own
-pooling layer does (sentence-transformers' batching machinery costs ~2 ms of a ~12 ms single-query encode). Alone,
-not in a padded batch: a text's embedding then never depends on which texts it was first encoded with (batches
-differ in the last bits, ~1e-7, and a field trained on labels embedded either way differs by ~0.2 mIoU), so labels,
-caches and fields are reproducible whatever the order of earlier calls. A hundred label texts take ~1 s, once.
+pooling layer does (without sentence-transformers' batching machinery). Alone, not in a padded batch: a text's
+embedding then never depends on which texts it was first encoded with (padded batches differ in the last bits),
+so labels, caches and fields are reproducible whatever the order of earlier calls.
 
 The model itself is loaded only when a text is missing from both caches: once the on-disk cache of a model
 exists (it names the model folder's files by size and time, so a replaced model gets a new one), `load` costs
-a file read instead of ~3 s of imports and weights, so a scripted `ovaf query` of known instructions starts fast.
+a file read instead of the imports and weights, so a scripted `ovaf query` of known instructions starts fast.
 """
 from __future__ import annotations
 

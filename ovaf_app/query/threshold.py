@@ -5,9 +5,7 @@ Automatic threshold (paper sec. 3.3: "the last prominent peak in the histogram o
   2. peaks of log(1 + smoothed counts) with prominence >= `prominence` (log units, so a small but distinct
      high-score bump -- a light switch is 30 of 380k kitchen points -- counts as much as a big one), each
      holding at least `min_peak_points` points from its valley up (an absolute count: a share of the cloud
-     would reject the smallest parts; measured on the sample kitchen, 2e-4 of the points = 76 rejected the
-     light switch and the mug handle, 36.9 -> 39.2 mIoU with 20); the reference's unfiltered `find_peaks`
-     picks noise spikes instead;
+     would reject the smallest parts); the reference's unfiltered `find_peaks` picks noise spikes instead;
   3. the last (highest-score) such peak is the answer's mode, unless selecting it would take more than
      `max_fraction` of the points (then it is the background's mode and there is no answer bump);
      `anchor="valley"` (default) thresholds at the histogram minimum between it and the adjacent lower
@@ -15,8 +13,7 @@ Automatic threshold (paper sec. 3.3: "the last prominent peak in the histogram o
      whole bump and nothing of its neighbour is selected; `anchor="peak"` uses the peak's centre as the
      reference code does (which keeps only the upper half of the bump). The adjacent peak, not the
      prominence base: when two parts' bumps are about as high (banana and apple for "the yellow fruit"),
-     the base of the upper one lies below both and its minimum would take the neighbour in too (sample
-     scenes, field kitchen / lab mIoU 58.3 / 66.5 -> 61.1 / 67.1; fusion baseline 57.2 / 66.5 -> 57.0 / 65.7).
+     the base of the upper one lies below both and its minimum would take the neighbour in too.
 Fallback (mode "fallback"), never an exception: when there is no such peak, the `fallback_quantile`
 quantile of the finite scores. Constant or all-NaN scores select nothing. NaN scores are never selected.
 """
@@ -34,7 +31,7 @@ from .. import native
 class ThresholdConfig:
     bins: int = 128
     smooth_bins: float = 1.5          # Gaussian sigma, in bins
-    prominence: float = 0.5           # in log(1 + count) units (0.5 beat 0.7 and 1.0 on the sample kitchen)
+    prominence: float = 0.5           # in log(1 + count) units
     min_peak_points: int = 20
     min_peak_fraction: float = 0.0    # ... and at least this share of the finite points (0: parts are tiny)
     max_fraction: float = 0.4         # a "peak" that selects more than this is the background

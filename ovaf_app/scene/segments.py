@@ -7,8 +7,7 @@ Segments = connected components of the cloud's kNN graph after cutting every edg
   - between points whose colours differ by more than `color_tol` (RGB distance in 0..1 units; a dark handle
     on a white door),
 then split by a grid of cell size `max_extent` metres so no segment grows large (a long, gently curving
-surface cannot carry one part's features across the room). Defaults tuned on the sample kitchen and lab
-(fusion baseline): stricter colour cuts (0.05-0.08) and cells of 0.25 m beat 0.12 / 0.35 m there.
+surface cannot carry one part's features across the room).
 
 `ensure_segments(store)` computes them once per scene and caches them under
 SCENE/cache/segments-<fingerprint>-<config hash>.npy (int32 label per cloud point, 0..S-1).
