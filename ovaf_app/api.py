@@ -75,14 +75,14 @@ def train(scene: SceneStore, out: str | Path, config: str | Path | None = None, 
     from .config import field_config_toml, is_project_file, query_config_for
     from .field.config import FieldConfig
     from .field.train import train_field
-    from .io_utils import check_writable
+    from .io_checks import check_writable
     from .perception.pipeline import ensure_labels, training_label_request
 
     out = Path(out)
     if out.suffix != ".ovaf":
         raise OvafError(f"{out}: field files end in .ovaf")
     check_writable(out, force)
-    cfg = FieldConfig.from_file(config, preset) if config else FieldConfig.preset(preset or "default")
+    cfg = FieldConfig.from_file(config, preset) if config else FieldConfig.from_preset(preset or "default")
     request = training_label_request(scene, config, labeler)
     labels = ensure_labels(scene, **request, progress=progress)
     query = query_config_for(None, config) if config and is_project_file(config) else QueryConfig()

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from .errors import InputError
-from .io_utils import read_config_file
+from .io_read import read_config_file
 
 SECTIONS = ("ingest", "fusion", "label", "field", "query")
 LABEL_KEYS = ("labeler", "noise", "keyframes")  # the request; everything else in [label] is labeller settings

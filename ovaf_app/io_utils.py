@@ -1,10 +1,10 @@
 """The one output writer: every file or folder a command writes goes through here.
 
 Rules (docs/ARCHITECTURE.md, "Outputs and faults"):
-- Checked before any work (`check_writable`, `check_output_folder`, `check_apart`): the final name fits the file
-  system (length, an existing folder on its way that takes new files); an existing target that is not a regular
-  file (FIFO, device, socket, folder) is refused even with --force; an existing file needs --force; no output
-  equals, contains or lies inside an input of the same command.
+- Checked before any work (io_checks.py: `check_writable`, `check_output_folder`, `check_apart`): the final name
+  fits the file system (length, an existing folder on its way that takes new files); an existing target that is
+  not a regular file (FIFO, device, socket, folder) is refused even with --force; an existing file needs --force;
+  no output equals, contains or lies inside an input of the same command.
 - Written to a staging name beside the final path, unique per process and call (`.NAME.PID-RANDOM.part.SUFFIX`),
   then renamed onto it: the target holds either its old content or the whole new one, never a mixture.
 - Concurrent writers of one path: with --force (or for caches) the last rename wins, whole; without --force the
@@ -22,21 +22,14 @@ import os
 import secrets
 import shutil
 import stat
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from .errors import InputError, OvafError
+from .io_checks import is_utf8, kind_of, name_max, nearest_folder, stat_or_none
 from .interrupts import Interrupted, install_signal_handlers, remove_staged  # noqa: F401 (re-exported)
 from .interrupts import remove_path as _remove, signals_deferred as _signals_deferred
 from .interrupts import track as _track, untrack as _untrack
-
-
-def _name_max(folder: Path) -> int:
-    try:
-        return int(os.pathconf(folder, "PC_NAME_MAX"))
-    except (OSError, ValueError):
-        return 255
 
 
 def staging_path(target: str | Path, tag: str = "part") -> Path:
@@ -46,141 +39,9 @@ def staging_path(target: str | Path, tag: str = "part") -> Path:
     suffix = target.suffix if len(os.fsencode(target.suffix)) <= 16 else ""
     tail = os.fsencode(f".{os.getpid()}-{secrets.token_hex(4)}.{tag}{suffix}")
     head = os.fsencode("." + target.name)
-    room = min(_name_max(_nearest_folder(target)), 255) - len(tail)
-    head = head[:room].decode("utf-8", errors="ignore").encode("utf-8") if _is_utf8(head) else head[:room]
+    room = min(name_max(nearest_folder(target)), 255) - len(tail)
+    head = head[:room].decode("utf-8", errors="ignore").encode("utf-8") if is_utf8(head) else head[:room]
     return target.with_name(os.fsdecode(head + tail))
-
-
-def _is_utf8(b: bytes) -> bool:
-    try:
-        b.decode("utf-8")
-        return True
-    except UnicodeDecodeError:
-        return False
-
-
-def _nearest_folder(p: Path) -> Path:
-    anc = p.parent
-    while _stat(anc) is None and anc != anc.parent:  # (Path.exists raises on a name that is too long)
-        anc = anc.parent
-    return anc
-
-
-def _kind(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a folder"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO (named pipe)"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a regular file"
-
-
-def _stat(p: Path) -> os.stat_result | None:
-    try:
-        return os.stat(p)  # follows links: a link to a device is a device
-    except OSError:  # missing, a dangling link, a name the system refuses: check_name says which
-        return None
-
-
-def check_input_file(path: str | Path, what: str = "file") -> Path:
-    """An input that is a readable regular file (a FIFO would block a reader for ever, a device never end)."""
-    p = Path(path)
-    st = _stat(p)
-    if st is None:
-        raise InputError(p, f"{what} not found")
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(p, f"is {_kind(st.st_mode)}, not a regular {what}")
-    return p
-
-
-def check_name(path: str | Path) -> Path:
-    """Fail early, with one line naming `path`, where it could not be created: every missing name on its way must
-    fit the file system, and the nearest existing folder must take a new file (probed with a temp file that is
-    removed at once; missing folders are made when the output is written)."""
-    p = Path(path)
-    if p.name in ("", ".", ".."):
-        raise InputError(p, "is not a file name")
-    if len(os.fsencode(os.path.abspath(p))) >= 4096:
-        raise InputError(p, "path is too long (at most 4095 bytes)")
-    anc = _nearest_folder(p)
-    st = _stat(anc)
-    if st is None or not stat.S_ISDIR(st.st_mode):
-        raise InputError(p, f"cannot be created: {anc} is not a folder")
-    limit = _name_max(anc)
-    q = p
-    while q != anc and q != q.parent:
-        n = len(os.fsencode(q.name))
-        if n > limit:
-            raise InputError(p, f"name {q.name[:40]}... is {n} bytes long; the file system allows {limit}")
-        q = q.parent
-    try:
-        with tempfile.TemporaryFile(dir=anc, prefix=".ovaf-probe-"):
-            pass
-    except OSError as exc:
-        raise InputError(p, f"cannot be created in {anc} ({exc.strerror or exc})") from None
-    return p
-
-
-check_can_create = check_name  # the older name
-
-
-def check_writable(path: str | Path, force: bool) -> Path:
-    """Before any work: an output file that may be written. An existing regular file needs `force`; anything
-    else there (folder, FIFO, device, socket) is refused even with it."""
-    p = Path(path)
-    st = _stat(p)
-    if st is not None:
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(p, f"is {_kind(st.st_mode)}, not a regular file: refusing to replace it")
-        if not force:
-            raise OvafError(f"{p}: already exists (use --force to overwrite)")
-    check_name(p)
-    return p
-
-
-def check_output_folder(path: str | Path, force: bool, marker: str | None = None) -> Path:
-    """Before any work: an output folder that may be written. An existing non-empty folder needs `force` and,
-    with `marker`, must hold that file (so --force replaces only what this program wrote); anything else
-    there is refused."""
-    p = Path(path)
-    st = _stat(p)
-    if st is not None:
-        if not stat.S_ISDIR(st.st_mode):
-            raise InputError(p, f"is {'a file' if stat.S_ISREG(st.st_mode) else _kind(st.st_mode)}, not a folder: "
-                                "refusing to replace it")
-        if any(p.iterdir()):
-            if not force:
-                raise OvafError(f"{p}: already exists (use --force to replace it)")
-            if marker and not (p / marker).is_file():
-                raise InputError(p, f"is a folder without {marker}: refusing to replace it, even with --force")
-    check_name(p)
-    return p
-
-
-def check_apart(outputs: Iterable[str | Path | None], inputs: Iterable[str | Path | None]) -> None:
-    """Refuse (before anything is touched) an output that is, contains or lies inside an input."""
-    ins = [(i, Path(os.path.realpath(i))) for i in inputs if i is not None and str(i) != ""]
-    for o in outputs:
-        if o is None or str(o) == "":
-            continue
-        ro = Path(os.path.realpath(o))
-        for i, ri in ins:
-            same = ro == ri
-            if not same and ro.exists() and ri.exists():
-                with contextlib.suppress(OSError):
-                    same = os.path.samefile(ro, ri)  # a hard link to the input
-            if same:
-                how = "is"
-            elif ri in ro.parents:
-                how = "lies inside"
-            elif ro in ri.parents:
-                how = "contains"
-            else:
-                continue
-            raise InputError(o, f"{how} the input {i}: inputs are never written (choose another output)")
 
 
 def _unwritable(target: Path, exc: OSError) -> OSError:
@@ -203,7 +64,7 @@ def _make_parents(folder: Path) -> list[Path]:
     """mkdir -p; returns the folders it made (deepest last) so a failed write can remove them again."""
     made = []
     q = folder
-    while _stat(q) is None and q != q.parent:
+    while stat_or_none(q) is None and q != q.parent:
         made.append(q)
         q = q.parent
     folder.mkdir(parents=True, exist_ok=True)
@@ -219,9 +80,9 @@ def _unmake(made: list[Path]) -> None:
 
 
 def _check_target(target: Path, replace: bool) -> None:
-    st = _stat(target)
+    st = stat_or_none(target)
     if st is not None and not stat.S_ISREG(st.st_mode):
-        raise InputError(target, f"is {_kind(st.st_mode)}, not a regular file: refusing to replace it")
+        raise InputError(target, f"is {kind_of(st.st_mode)}, not a regular file: refusing to replace it")
     if not replace and os.path.lexists(target):
         raise OvafError(f"{target}: already exists (another process wrote it meanwhile; use --force to replace it)")
 
@@ -279,10 +140,11 @@ def _folders_locked(folders: Iterable[Path], wait_s: float = 5.0) -> Iterator[No
 
 
 @contextlib.contextmanager
-def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterator[list[Path]]:
+def staged_outputs(finals: Iterable[str | Path], replace: bool = True, cache: bool = False) -> Iterator[list[Path]]:
     """Yield one staging path beside each final path; when the block succeeds, all are renamed into place (the
     renames are not interrupted by signals), else all are removed. `replace=False`: a target that appeared
-    meanwhile is not replaced (OvafError, nothing renamed)."""
+    meanwhile is not replaced (OvafError, nothing renamed). `cache=True`: a cache entry, not a command's output
+    (the tests' hold of staged outputs, $OVAF_HOLD_STAGED_S, does not apply)."""
     targets = [Path(f) for f in finals]
     staged: list[Path] = []
     made: list[Path] = []
@@ -299,7 +161,8 @@ def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterat
                 _track(s)
                 staged.append(s)
         yield staged
-        _hold()
+        if not cache:
+            _hold()
         with _signals_deferred(), _folders_locked({t.parent for t in targets}):
             for t in targets:
                 _check_target(t, replace)
@@ -317,9 +180,10 @@ def staged_outputs(finals: Iterable[str | Path], replace: bool = True) -> Iterat
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, replace: bool = True) -> Iterator[Path]:
-    """Yield a staging path beside `path`; rename it onto `path` only if the block succeeds."""
-    with staged_outputs([path], replace) as (tmp,):
+def atomic_path(path: str | Path, replace: bool = True, cache: bool = False) -> Iterator[Path]:
+    """Yield a staging path beside `path`; rename it onto `path` only if the block succeeds (`cache`: see
+    staged_outputs)."""
+    with staged_outputs([path], replace, cache) as (tmp,):
         yield tmp
 
 
@@ -418,49 +282,3 @@ def write_json(path: str | Path, obj: Any, indent: int | None = 2, replace: bool
     """Write JSON atomically."""
     with atomic_path(path, replace) as tmp:
         tmp.write_text(json.dumps(obj, indent=indent))
-
-
-def _no_constant(name: str):
-    raise ValueError(f"non-finite number {name} (numbers must be finite)")
-
-
-def _finite_float(text: str) -> float:
-    v = float(text)
-    if v != v or v in (float("inf"), float("-inf")):
-        raise ValueError(f"number {text[:30]} is out of range (numbers must be finite)")
-    return v
-
-
-def parse_json(text: str) -> Any:
-    """json.loads that refuses NaN, Infinity and numbers that overflow to them."""
-    return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
-
-
-def read_json(path: str | Path) -> Any:
-    """Read JSON (finite numbers only), turning any failure into a one-line InputError."""
-    p = check_input_file(path)
-    try:
-        return parse_json(p.read_text())
-    except OSError as exc:
-        raise InputError(p, f"cannot read ({exc.strerror or exc})") from None
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise InputError(p, f"not valid JSON ({exc})") from None
-
-
-def read_config_file(path: str | Path, what: str = "config") -> dict[str, Any]:
-    """A JSON or TOML (by suffix) object of settings; any failure is a one-line InputError naming the file."""
-    import tomllib
-
-    p = check_input_file(path, what)
-    toml = p.suffix.lower() == ".toml"
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise InputError(p, f"cannot read {what} ({exc.strerror or exc})") from None
-    try:
-        data = tomllib.loads(text) if toml else parse_json(text)
-    except (tomllib.TOMLDecodeError, ValueError, UnicodeDecodeError, RecursionError) as exc:
-        raise InputError(p, f"not valid {'TOML' if toml else 'JSON'} ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(p, f"{what} must be an object of settings")
-    return data

@@ -78,7 +78,7 @@ def ensure_field(scene_dir: Path, field_path: Path, preset: str = "default", var
     from .scene.store import SceneStore
 
     store = SceneStore(scene_dir)
-    config = FieldConfig.preset(preset, **({"variant": variant} if variant else {}))
+    config = FieldConfig.from_preset(preset, **({"variant": variant} if variant else {}))
     labels = ensure_labels(store, labeler=labeler, noise=noise, progress=progress)
     if not force and field_is_current(field_path, store, config, labels):
         return field_path

@@ -117,7 +117,8 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
 
 def test_atomic_writes_name_the_target_when_the_place_refuses(tmp_path):
     from ovaf_app.errors import InputError
-    from ovaf_app.io_utils import atomic_dir, check_can_create, check_writable
+    from ovaf_app.io_utils import atomic_dir
+    from ovaf_app.io_checks import check_name, check_writable
 
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
@@ -127,10 +128,10 @@ def test_atomic_writes_name_the_target_when_the_place_refuses(tmp_path):
                 pass
         assert err.value.filename == str(blocker / "sub" / "out.json")
     with pytest.raises(InputError, match="a-file is not a folder"):
-        check_can_create(blocker / "out.json")
+        check_name(blocker / "out.json")
     with pytest.raises(InputError, match="is a folder"):
         check_writable(tmp_path, force=True)
-    assert check_can_create(tmp_path / "new" / "deeper" / "x.json") == tmp_path / "new" / "deeper" / "x.json"
+    assert check_name(tmp_path / "new" / "deeper" / "x.json") == tmp_path / "new" / "deeper" / "x.json"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # the probes leave nothing behind
 
 

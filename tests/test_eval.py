@@ -9,7 +9,7 @@ import pytest
 from conftest import plane_frame
 from ovaf_app.cli import main as cli_main
 from ovaf_app.errors import OvafError
-from ovaf_app.eval.benchmark import markdown_table, plots
+from ovaf_app.eval.benchmark_report import markdown_table, plots
 from ovaf_app.eval.metrics import evaluate, query_metrics
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app.field.features import features_path_for
@@ -220,7 +220,7 @@ def test_text_ceiling_names_the_part_the_instruction_is_nearest_to(gt_store):
 
 
 def test_fusion_gaps_compare_against_the_baseline_with_and_without_the_prior():
-    from ovaf_app.eval.benchmark import fusion_gaps
+    from ovaf_app.eval.benchmark_report import fusion_gaps
 
     m = {k: {"mIoU": v, "mPrec": v, "mRec": v, "accuracy": 0.5}
          for k, v in {"full": 64.0, "field_only": 62.0, "field_only_no_segment_prior": 55.0,

@@ -61,7 +61,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(**kw) -> FieldConfig:
-    return FieldConfig.preset("tiny", **kw)
+    return FieldConfig.from_preset("tiny", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -159,10 +159,10 @@ def test_merge_detections_groups_near_duplicates():
 # --- config -----------------------------------------------------------------------------------------------
 def test_config_presets_variants_and_files(tmp_path):
     for name in ("default", "fast", "tiny"):
-        assert FieldConfig.preset(name).preset == name
+        assert FieldConfig.from_preset(name).preset == name
     (tmp_path / "c.toml").write_text('preset = "fast"\nvariant = "concat"\nmax_steps = 7\n')
     c = FieldConfig.from_file(tmp_path / "c.toml")
-    assert (c.preset, c.variant, c.max_steps, c.levels) == ("fast", "concat", 7, FieldConfig.preset("fast").levels)
+    assert (c.preset, c.variant, c.max_steps, c.levels) == ("fast", "concat", 7, FieldConfig.from_preset("fast").levels)
     (tmp_path / "c.json").write_text(json.dumps({"radius": 0.2}))
     assert FieldConfig.from_file(tmp_path / "c.json").radius == 0.2
     (tmp_path / "bad.json").write_text(json.dumps({"no_such_key": 1}))

@@ -110,7 +110,7 @@ def test_visit_id_must_be_usable_by_the_evaluator(tmp_path, oracle, capsys):
 
 
 def test_benchmark_table_shows_ap_beside_miou():
-    from ovaf_app.eval.benchmark import markdown_table
+    from ovaf_app.eval.benchmark_report import markdown_table
 
     row = {"mIoU": 61.25, "mPrec": 70.0, "mRec": 65.0, "accuracy": 0.8, "AP": 21.04, "AP50": 44.44, "AP25": 66.66}
     md = markdown_table({"scenes": [{"scene": "kitchen", "methods": {"full": row, "fusion": {**row, "AP50": 12.0}}}]})

@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..batch import BatchOptions, plan_sources, run_local, run_ray, write_summary
-    from ..io_utils import check_can_create
+    from ..io_checks import check_name
 
     if args.jobs < 1 or args.stage_threads < 1:
         raise OvafError("--jobs and --stage-threads must be >= 1")
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise OvafError(f"{out}: exists and is not a folder")
-    check_can_create(out / "summary.json")
+    check_name(out / "summary.json")
     specs = plan_sources(args.sources)
     opts = BatchOptions(preset=args.preset, max_steps=args.max_steps, threads=args.stage_threads,
                         keyframes=args.keyframes, voxel=args.voxel, stride=args.stride, max_frames=args.max_frames,

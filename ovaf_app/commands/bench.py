@@ -11,7 +11,8 @@ from pathlib import Path
 
 from ..benchmarks import SCALE_SECTIONS, SECTIONS
 from ..errors import OvafError
-from ..io_utils import check_writable, write_json
+from ..io_utils import write_json
+from ..io_checks import check_writable
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -46,9 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _benchmark(args: argparse.Namespace) -> int:
     from ..eval.benchmark import run_benchmark
-    from ..io_utils import check_can_create
+    from ..io_checks import check_name
 
-    check_can_create(Path(args.out) / "benchmark.json")
+    check_name(Path(args.out) / "benchmark.json")
 
     from ..scene.synthetic import KINDS
 
@@ -84,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.scene or not (args.field or args.scenefun3d_gt):
         raise OvafError("give SCENE and --field FIELD (or --benchmark)")
     from ..field.features import features_path_for
-    from ..io_utils import check_apart, check_writable, write_json
+    from ..io_utils import write_json
+    from ..io_checks import check_apart, check_writable
     from ..scene.store import SceneStore
 
     if args.json:

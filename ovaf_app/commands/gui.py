@@ -47,7 +47,7 @@ def validate(args: argparse.Namespace) -> None:
     import math
 
     from ..field.features import features_path_for
-    from ..io_utils import check_apart, check_writable
+    from ..io_checks import check_apart, check_writable
 
     if args.query is not None:
         from ..query.engine import validate_texts

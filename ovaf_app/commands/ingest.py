@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     # Warnings (e.g. skipped corrupt frames) print as single "ovaf: warning: ..." lines, not tracebacks.
     logging.basicConfig(level=logging.WARNING, format="ovaf: warning: %(message)s")
     out = Path(args.out)
-    from ..io_utils import check_apart, check_output_folder
+    from ..io_checks import check_apart, check_output_folder
 
     # The capture read is never written; --force replaces only a scene folder.
     if args.src and not args.synthetic:

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     store = SceneStore(args.scene)
     request = label_request(store, args.config, args.labeler, args.noise, args.keyframes)
     if args.rerun:
-        from ..io_utils import check_apart, check_writable
+        from ..io_checks import check_apart, check_writable
 
         check_writable(args.rerun, args.force)  # before any labelling
         check_apart([args.rerun], [args.scene, args.config])

@@ -59,7 +59,8 @@ def _outputs(args: argparse.Namespace, texts: list[str]) -> list[Path]:
 
 def run(args: argparse.Namespace) -> int:
     from ..field.features import features_path_for
-    from ..io_utils import check_apart, check_writable, staged_outputs
+    from ..io_utils import staged_outputs
+    from ..io_checks import check_apart, check_writable
     from ..query.engine import validate_texts
     from ..scene.store import SceneStore
 

@@ -41,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("EGL_PLATFORM", "surfaceless")  # before open3d is imported
     from ..field.features import features_path_for
-    from ..io_utils import check_apart, check_writable, staged_outputs
+    from ..io_utils import staged_outputs
+    from ..io_checks import check_apart, check_writable
     from ..scene.store import SceneStore
 
     if args.text is not None and not args.field:

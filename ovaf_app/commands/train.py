@@ -39,7 +39,7 @@ def build_config(args: argparse.Namespace):
 
     try:
         cfg = (FieldConfig.from_file(args.config, args.preset) if args.config
-               else FieldConfig.preset(args.preset or "default"))
+               else FieldConfig.from_preset(args.preset or "default"))
     except ValueError as exc:
         raise OvafError(str(exc)) from None
     overrides = {}
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..device import resolve_device
     from ..field.io import checkpoint_path
-    from ..io_utils import check_apart, check_writable
+    from ..io_checks import check_apart, check_writable
 
     store = SceneStore(args.scene)
     cfg = build_config(args)

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io_utils import atomic_path, read_json, write_json
+from ..io_utils import atomic_path, write_json
+from ..io_read import read_json
 
 LABELS = Path(__file__).resolve().parent.parent / "data" / "redkitchen" / "parts.json"
 

@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError, OvafError
-from ..io_utils import check_can_create
+from ..io_checks import check_name
 from ..query.result import QueryResult
 from ..scene.store import SceneStore
 from .ap import EXCLUDED, Description, average_precision
@@ -185,7 +185,7 @@ def check_out_dir(out: str | Path, visit_id: str, force: bool) -> list[Path]:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "is a file, not a folder")
-    check_can_create(out / "probe")
+    check_name(out / "probe")
     old = sorted(out.glob(f"{visit_id}_*.txt")) + sorted((out / "predicted_masks").glob(f"{visit_id}_*.txt"))
     if old and not force:
         raise OvafError(f"{old[0]}: files of visit {visit_id} already exist in {out} (use --force to replace them)")

@@ -104,7 +104,7 @@ def kitchen_time_to_quality(out_dir: Path, scene_dir: Path | None = None, config
                 print(f"  step {step}: {seconds:.1f} s, mIoU {curve[-1][1]:.2f}", flush=True)
 
         t = time.perf_counter()
-        field = train_field(store, labels, Path(tmp) / "kitchen.ovaf", config or FieldConfig.preset("default"),
+        field = train_field(store, labels, Path(tmp) / "kitchen.ovaf", config or FieldConfig.from_preset("default"),
                             device="cpu", progress=progress, eval_callback=on_eval)
         total = time.perf_counter() - t
         res = QueryEngine(store, field).run([q["text"] for q in queries])  # what `ovaf query` answers with
@@ -145,7 +145,7 @@ def _load() -> float:
 
 
 def run(quick: bool = False) -> dict:
-    cfg = FieldConfig.preset("default")
+    cfg = FieldConfig.from_preset("default")
     reps = 3 if quick else 25  # steps are ~40 ms: a longer median costs nothing and steadies the figure
     wall, _ = train_throughput(cfg, repeats=reps)
     wall1, cpu1 = train_throughput(cfg, repeats=reps, threads=1)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..io_utils import read_config_file
+from ..io_read import read_config_file
 from ..registry import Registry
 
 # The field's variants (the paper's ablations); the rules behind each name are FieldConfig's properties and
@@ -147,7 +147,7 @@ class FieldConfig:
         return tuple(PRESETS)
 
     @staticmethod
-    def preset(name: str = "default", **overrides: Any) -> "FieldConfig":
+    def from_preset(name: str = "default", **overrides: Any) -> "FieldConfig":
         if name not in PRESETS:
             raise ValueError(f"unknown field preset {name!r} (expected one of {', '.join(PRESETS)})")
         return replace(FieldConfig(), preset=name, **{**PRESETS[name], **overrides})
@@ -169,7 +169,7 @@ class FieldConfig:
         base = d.pop("preset", "default")
         base = preset or base
         try:
-            cfg = FieldConfig.preset(str(base))
+            cfg = FieldConfig.from_preset(str(base))
             typed = {}
             for k, v in d.items():
                 t = type(getattr(cfg, k))

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..io_utils import atomic_path, check_input_file
+from ..io_utils import atomic_path
+from ..io_checks import check_input_file
 
 HEADS = ("visual", "affordance")
 FEATURES_SUFFIX = ".features.safetensors"

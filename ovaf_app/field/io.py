@@ -14,7 +14,8 @@ from typing import Any
 import torch
 
 from ..errors import InputError
-from ..io_utils import atomic_path, check_input_file
+from ..io_utils import atomic_path
+from ..io_checks import check_input_file
 from .config import FieldConfig
 from .model import AffordanceField
 

@@ -262,7 +262,7 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
                 saved_config: str | None = None) -> Path:
     """Train a field on `labels`, write `out` (.ovaf) and its FeatureCache beside it; returns `out`.
     `saved_config`: the TOML text of the configuration that produced it, written to FIELD.config.toml with them."""
-    cfg = config or FieldConfig.preset("default")
+    cfg = config or FieldConfig.from_preset("default")
     out = Path(out)
     labels.validate(out)
     if len(labels) == 0:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..io_utils import read_json
+from ..io_read import read_json
 from . import ontology
 
 BUNDLED = Path(__file__).resolve().parent.parent / "data" / "affordances.json"

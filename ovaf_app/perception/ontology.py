@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..errors import InputError
-from ..io_utils import read_json
+from ..io_read import read_json
 
 BUNDLED_ONTOLOGY = Path(__file__).resolve().parent.parent / "data" / "ontology.json"
 NEIGHBOURS = 2  # confusable objects per member: its neighbours in the category's list

@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError, OvafError
-from ..io_utils import mark_used, prune_cache, read_config_file, read_json, write_json
+from ..io_utils import mark_used, prune_cache, write_json
+from ..io_read import read_config_file, read_json
 from ..scene.store import SceneStore
 from .base import LABELER_CHOICES, LABELERS
 from .build import BuildConfig, build_labelset

@@ -183,7 +183,7 @@ class TextEncoder:
             for t in new_texts:
                 merged[_text_key(t)] = self._mem[t]
             keys = sorted(merged)
-            with atomic_path(path) as tmp:
+            with atomic_path(path, cache=True) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, keys=np.array(keys), emb=np.stack([merged[k] for k in keys]).astype(np.float32))
             if path == self._disk_from:

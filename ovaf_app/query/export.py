@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from ..io_utils import atomic_path, check_writable
+from ..io_utils import atomic_path
+from ..io_checks import check_writable
 from ..scene.ply import write_cloud_ply
 from ..scene.store import SceneStore
 from .grasp import AXIS_CONVENTION

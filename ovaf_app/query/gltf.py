@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io_utils import atomic_path, check_writable
+from ..io_utils import atomic_path
+from ..io_checks import check_writable
 from ..render.colors import TARGET_RGB, point_colors, srgb_to_linear
 from ..render.gripper import gripper_mesh
 from ..render.views import scene_up

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import rerun_tree as tree
-from ..io_utils import atomic_path, check_writable
+from ..io_utils import atomic_path
+from ..io_checks import check_writable
 from ..scene.store import SceneStore
 from .result import QueryResult
 from .threshold import histogram

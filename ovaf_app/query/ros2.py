@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, OvafError
-from ..io_utils import check_can_create
+from ..io_checks import check_name
 from ..scene.store import SceneStore
 from .result import QueryResult
 
@@ -52,7 +52,7 @@ def check_bag_path(path: str | Path, force: bool) -> Path:
             raise OvafError(f"{p}: already exists (use --force to overwrite)")
         if not (p.is_dir() and (p / "metadata.yaml").is_file()):
             raise InputError(p, "exists and is not a rosbag2 folder (no metadata.yaml); not replacing it")
-    check_can_create(p)
+    check_name(p)
     return p
 
 

@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from ..errors import OvafError
-from ..io_utils import atomic_path, check_writable
+from ..io_utils import atomic_path
+from ..io_checks import check_writable
 from ..query.result import QueryResult
 from ..scene.store import SceneStore
 from .colors import BACKGROUND_O3D, point_colors

@@ -138,7 +138,7 @@ def ensure_segments(store: SceneStore, cfg: SegmentConfig | None = None) -> np.n
     lab = compute_segments(cloud.xyz, cloud.normals, cloud.rgb, store.voxel, cfg)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
+        with atomic_path(path, cache=True) as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, lab)
     except OSError:

@@ -25,7 +25,9 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, OvafError
-from ..io_utils import atomic_dir, check_input_file, read_json
+from ..io_utils import atomic_dir
+from ..io_checks import check_input_file
+from ..io_read import read_json
 from . import schema
 from .fusion import FusionConfig, VoxelAccumulator, finish, reduce_frame
 from .model import Frame, FrameSkipped, Intrinsics, PointCloud, Scene

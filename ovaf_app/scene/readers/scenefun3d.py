@@ -335,10 +335,10 @@ def _scan_normals(xyz: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """PCA normals of the laser scan, flipped to face the nearest camera centre of the videos."""
     from scipy.spatial import cKDTree
 
-    from ..fusion import estimate_normals
+    from ..normals import estimate_normals
 
     spacing = _spacing(xyz)
-    n = estimate_normals(xyz, None, spacing, None)
+    n = estimate_normals(xyz, None, spacing)
     _, j = cKDTree(centres).query(xyz, k=1)
     flip = np.sum(n * (centres[j] - xyz), axis=1) < 0
     n[flip] *= -1

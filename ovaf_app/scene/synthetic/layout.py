@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import inventory as inv
+from . import lab_inventory as labinv
 from .inventory import Material, Piece, SceneObject, mat
 from .parts import box_between, merge
 
@@ -223,13 +224,13 @@ def lab(seed: int) -> Layout:
     dw, dd, dh = 1.6, 0.75, 0.74
     d0x = 1.65 + rng.uniform(-0.15, 0.15)
     objs.append(inv.table(desk_colour, dw, dd, dh, name="desk").placed((d0x, D - dd / 2 - 0.02, 0.0)))
-    objs.extend(o.placed((d0x + dw / 2 - 0.3, D - 0.3, 0.0)) for o in inv.drawer_pedestal(front, handle))
+    objs.extend(o.placed((d0x + dw / 2 - 0.3, D - 0.3, 0.0)) for o in labinv.drawer_pedestal(front, handle))
     mx = d0x + rng.uniform(-0.25, 0.1)
-    objs.append(inv.monitor(_pick(rng, ["black", "grey", "white"])).placed((mx, D - 0.32, dh)))
+    objs.append(labinv.monitor(_pick(rng, ["black", "grey", "white"])).placed((mx, D - 0.32, dh)))
     kx = mx + rng.uniform(-0.05, 0.05)
-    objs.append(inv.keyboard(_pick(rng, ["black", "white", "grey"])).placed((kx, D - 0.6 + rng.uniform(-0.02, 0.02), dh),
+    objs.append(labinv.keyboard(_pick(rng, ["black", "white", "grey"])).placed((kx, D - 0.6 + rng.uniform(-0.02, 0.02), dh),
                                                                           rng.uniform(-5, 5)))
-    objs.append(inv.mouse(_pick(rng, ["grey", "black", "white"])).placed((kx + 0.34 + rng.uniform(0, 0.06), D - 0.58, dh),
+    objs.append(labinv.mouse(_pick(rng, ["grey", "black", "white"])).placed((kx + 0.34 + rng.uniform(0, 0.06), D - 0.58, dh),
                                                                        rng.uniform(-15, 15)))
     objs.append(inv.mug(_pick(rng, ["red", "blue", "green", "white", "black"]))
                 .placed((d0x - dw / 2 + 0.18 + rng.uniform(0, 0.12), D - 0.45 + rng.uniform(-0.08, 0.08), dh),
@@ -238,11 +239,11 @@ def lab(seed: int) -> Layout:
     # Desk 1 on the right wall: laptop, bottle, scissors.
     d1y = 1.55 + rng.uniform(-0.15, 0.15)
     objs.append(inv.table(desk_colour, dw, dd, dh, name="desk").placed((W - dd / 2 - 0.02, d1y, 0.0), 90))
-    objs.append(inv.laptop(_pick(rng, ["grey", "silver", "black"]), rng.uniform(100, 120))
+    objs.append(labinv.laptop(_pick(rng, ["grey", "silver", "black"]), rng.uniform(100, 120))
                 .placed((W - 0.4, d1y + rng.uniform(-0.2, 0.1), dh), -90 + rng.uniform(-10, 10)))
     objs.append(inv.bottle(_pick(rng, ["blue", "green", "teal"]), _pick(rng, ["white", "red", "black"]))
                 .placed((W - 0.18, d1y + 0.5 + rng.uniform(-0.05, 0.1), dh)))
-    objs.append(inv.scissors(_pick(rng, ["orange", "red", "blue", "black"]))
+    objs.append(labinv.scissors(_pick(rng, ["orange", "red", "blue", "black"]))
                 .placed((W - 0.5 + rng.uniform(-0.08, 0.05), d1y - 0.5 + rng.uniform(-0.1, 0.05), dh), rng.uniform(0, 360)))
 
     # Office chairs at both desks.
@@ -255,13 +256,13 @@ def lab(seed: int) -> Layout:
 
     # Tall double-door cabinet in the back-right corner.
     cab_x = W - 0.45
-    objs.append(_on_wall(inv.tall_cabinet(front, handle), "back", cab_x, 0.0, size, 0.225))
+    objs.append(_on_wall(labinv.tall_cabinet(front, handle), "back", cab_x, 0.0, size, 0.225))
 
     # Whiteboard with two markers on its tray, door and light switch: all on the left wall.
     wb_y, wb_z = 2.6 + rng.uniform(-0.12, 0.12), 0.95
-    objs.append(_on_wall(inv.whiteboard(), "left", wb_y, wb_z, size))
+    objs.append(_on_wall(labinv.whiteboard(), "left", wb_y, wb_z, size))
     for i, c in enumerate(rng.choice(["red", "blue", "green", "black"], size=2, replace=False)):
-        m = inv.marker(str(c)).placed((0.0, 0.0, 0.0), 90 + rng.uniform(-8, 8))
+        m = labinv.marker(str(c)).placed((0.0, 0.0, 0.0), 90 + rng.uniform(-8, 8))
         objs.append(m.placed((0.035, wb_y - 0.25 + 0.35 * i + rng.uniform(-0.05, 0.05), wb_z - 0.012)))
     dy = 0.9 + rng.uniform(-0.05, 0.1)
     hinge_left = bool(rng.integers(2))
