@@ -15,24 +15,13 @@ import torch  # noqa: E402
 
 from ovaf_app.errors import OvafError  # noqa: E402
 from ovaf_app.perception import model_nets, models  # noqa: E402
+from ovaf_app.perception.models_bench import byte_tokenizer  # noqa: E402
 from ovaf_app.perception.superres import ClassicalUpscaler  # noqa: E402
 from ovaf_app.scene.model import Frame, Intrinsics  # noqa: E402
 
 from conftest import REDKITCHEN, plane_frame  # noqa: E402
 
 VOCAB = ["refrigerator", "microwave", "cabinet", "light_switch"]
-
-
-def _byte_chars() -> list[str]:
-    """GPT-2/CLIP byte-to-unicode alphabet: a tokenizer vocabulary covering every byte without merges."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
-    cs, n = bs[:], 0
-    for b in range(256):
-        if b not in bs:
-            bs.append(b)
-            cs.append(256 + n)
-            n += 1
-    return [chr(c) for c in cs]
 
 
 @pytest.fixture(scope="module")
@@ -44,13 +33,9 @@ def tiny(tmp_path_factory) -> dict[str, str]:
     from transformers.models.vit.image_processing_pil_vit import ViTImageProcessorPil
 
     root = tmp_path_factory.mktemp("tiny_models")
-    chars = _byte_chars()
-    vocab = {"<pad>": 0, **{c: 1 + i for i, c in enumerate(chars)},
-             **{c + "</w>": 1 + len(chars) + i for i, c in enumerate(chars)}}
-    bos, eos = len(vocab), len(vocab) + 1
-    vocab.update({"<|startoftext|>": bos, "<|endoftext|>": eos})
-    tok = T.CLIPTokenizer(vocab=vocab, merges=[], model_max_length=64)
-    text = dict(vocab_size=len(vocab), hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+    tok = byte_tokenizer(max_length=64)
+    bos, eos = len(tok) - 2, len(tok) - 1
+    text = dict(vocab_size=len(tok), hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
                 max_position_embeddings=64, bos_token_id=bos, eos_token_id=eos, pad_token_id=eos)
     vision = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=2, num_attention_heads=2, image_size=32,
                   patch_size=8)

@@ -29,6 +29,7 @@ import numpy as np
 from ..errors import InputError, OvafError
 from ..io_checks import check_name
 from ..query.result import QueryResult
+from ..scene.schema import read_point_mask
 from ..scene.store import SceneStore
 from .ap import EXCLUDED, Description, average_precision
 
@@ -90,13 +91,7 @@ def excluded_points(store: SceneStore) -> np.ndarray:
     p = store.path / EXCLUDE_FILE
     if not p.is_file():
         return np.zeros(n, bool)
-    try:
-        ex = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(p, f"cannot read ({exc})") from None
-    if ex.shape != (n,):
-        raise InputError(p, f"has {ex.shape} entries, cloud has {n} points")
-    return ex.astype(bool)
+    return read_point_mask(p, n)
 
 
 def instance_ids(part_ids: np.ndarray, excluded: np.ndarray, targets: Sequence[int]) -> np.ndarray:

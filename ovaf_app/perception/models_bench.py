@@ -34,16 +34,17 @@ def _byte_chars() -> list[str]:
     return [chr(c) for c in cs]
 
 
-def _tokenizer():
-    """A CLIP tokenizer over single bytes (no merges: the real vocabulary file cannot be downloaded); the
-    text towers keep their real 49408-entry embedding tables."""
+def byte_tokenizer(max_length: int = 77):
+    """A CLIP tokenizer over single bytes (no merges: the real vocabulary file cannot be downloaded), with
+    <|startoftext|> and <|endoftext|> as its last two ids (bench models keep their real 49408-entry text
+    embedding tables; the tests' tiny models size theirs to this vocabulary)."""
     import transformers as T
 
     chars = _byte_chars()
     vocab = {"<pad>": 0, **{c: 1 + i for i, c in enumerate(chars)},
              **{c + "</w>": 1 + len(chars) + i for i, c in enumerate(chars)}}
     vocab.update({"<|startoftext|>": len(vocab), "<|endoftext|>": len(vocab) + 1})
-    return T.CLIPTokenizer(vocab=vocab, merges=[], model_max_length=77)
+    return T.CLIPTokenizer(vocab=vocab, merges=[], model_max_length=max_length)
 
 
 def build_models(device: str = "cpu") -> dict[str, tuple]:
@@ -54,7 +55,7 @@ def build_models(device: str = "cpu") -> dict[str, tuple]:
     from . import model_nets
 
     torch.manual_seed(0)
-    tok = _tokenizer()
+    tok = byte_tokenizer()
     owl = T.Owlv2ForObjectDetection(T.Owlv2Config(vision_config={"image_size": 960, "patch_size": 16}))
     with torch.no_grad():  # random box heads emit degenerate boxes: damp them to patch-sized boxes
         owl.box_head.dense2.weight.mul_(0.01)

@@ -177,3 +177,16 @@ def check_queries(path: Path, data: Any, part_ids: set[int] | None) -> list[dict
             if part_ids is not None and t not in part_ids:
                 raise InputError(path, f"entry {i} ({q['text'][:40]!r}): target {t} is not a part id of labels.json")
     return data
+
+
+def read_point_mask(path: Path, n_points: int, what: str = "cloud has") -> np.ndarray:
+    """(n_points,) bool from an .npy file of one entry per point (a crop mask, excluded points); any other file
+    is one InputError naming it."""
+    try:
+        mask = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"cannot read ({exc})") from None
+    if mask.shape != (n_points,):
+        raise InputError(path, f"has {mask.shape} entries, {what} {n_points} points")
+    return mask.astype(bool)
+

@@ -38,6 +38,7 @@ import numpy as np
 from ...errors import InputError
 from ..model import Frame, FrameSkipped, Intrinsics, PointCloud, Scene
 from ..ply import read_cloud_ply
+from ..schema import read_point_mask
 from ._common import SkipLog, log, pose_problem, read_depth_png, read_rgb, select
 
 AFFORDANCES = ("rotate", "key_press", "tip_push", "hook_pull", "pinch_pull", "hook_turn", "foot_push",
@@ -256,13 +257,7 @@ def _crop(path: Path, visit: str, n: int) -> np.ndarray | None:
     p = path / f"{visit}_crop_mask.npy"
     if not p.is_file():
         return None
-    try:
-        mask = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(p, f"cannot read ({exc})") from None
-    if mask.shape != (n,):
-        raise InputError(p, f"has {mask.shape} entries, the laser scan has {n} points")
-    keep = np.flatnonzero(mask.astype(bool))
+    keep = np.flatnonzero(read_point_mask(p, n, "the laser scan has"))
     if not len(keep):
         raise InputError(p, "keeps no laser-scan point")
     return keep

@@ -18,16 +18,16 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ...errors import OvafError
-from ..fusion import FusionConfig, fuse_frames
-from ..model import Frame, Scene
+from ..fusion import FusionConfig
+from ..model import Scene
 from .camera import camera_path, intrinsics
+from .capture import fuse_capture, render_frames
 from .labels import LABEL_RADIUS, label_points, part_table
 from .layout import KINDS, build_layout
-from .noise import CaptureNoise, drift_poses, noisy_colour, noisy_depth
+from .noise import CaptureNoise, drift_poses
 from .queries import build_queries
 from .render import Renderer
 
@@ -43,7 +43,6 @@ TEST_FAMILIES = ("home",)
 
 DEFAULT_FRAMES = 60
 FRAMES = {"home": 100}  # kinds whose camera path is longer than DEFAULT_FRAMES covers
-MIN_SAMPLES = 6  # at 640x480: fused voxels supported by fewer depth pixels are outliers (flying pixels, noise)
 GENERATOR_VERSION = 1
 
 
@@ -54,13 +53,6 @@ def _env_default(name: str, default: int) -> int:
         return int(raw) if raw else default
     except ValueError:
         raise OvafError(f"{name}={raw!r}: expected an integer") from None
-
-
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise OvafError("could not encode a ground-truth mask")
-    return buf.tobytes()
 
 
 def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConfig | None = None,
@@ -90,25 +82,8 @@ def generate_scene(kind: str, out: str | Path, seed: int = 0, fusion: FusionConf
     true_poses = camera_path(layout.views, n, rng)
     poses = drift_poses(true_poses, rng, noise)
 
-    colour: list[np.ndarray] = []
-    depth_mm: list[np.ndarray] = []
-    extra: dict[str, object] = {}
-    for i in tqdm(range(n), desc=f"rendering {kind}", unit="frame", disable=None if progress else True):
-        r = renderer.render(true_poses[i], K)
-        depth_mm.append(noisy_depth(r, rng, noise))
-        colour.append(noisy_colour(r, rng, noise))
-        extra[f"gt/{i:06d}.part.png"] = _png((r.part + 1).astype(np.uint16))
-        extra[f"gt/{i:06d}.instance.png"] = _png((r.instance + 1).astype(np.uint16))
-
-    def frame(i: int) -> Frame:
-        return Frame(i, colour[i], depth_mm[i].astype(np.float32) / 1000.0, poses[i], K, K, name=f"{i:06d}")
-
-    loaders = [lambda i=i: frame(i) for i in range(n)]
-    # The outlier threshold is in depth pixels: scale it with the image size (same pixels per voxel).
-    min_count = max(1, int(round(MIN_SAMPLES * width * height / (640 * 480))))
-    cloud = fuse_frames((f() for f in loaders), fusion, min_count=min_count)
-    if len(cloud) == 0:
-        raise OvafError(f"synthetic {kind}: no valid depth (frames too small?)")
+    loaders, extra = render_frames(renderer, true_poses, poses, K, rng, noise, f"rendering {kind}", progress)
+    cloud = fuse_capture(loaders, fusion, width, height, f"synthetic {kind}")
     part_ids = label_points(renderer, cloud.xyz)
     extra.update({
         "labels.json": {"parts": parts, "objects": objects, "label_radius_m": LABEL_RADIUS,

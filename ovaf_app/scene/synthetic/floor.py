@@ -24,13 +24,14 @@ from typing import Any
 import numpy as np
 
 from ...errors import OvafError
-from ..fusion import FusionConfig, fuse_frames
-from ..model import Frame, Scene
+from ..fusion import FusionConfig
+from ..model import Scene
 from .camera import camera_path, intrinsics
+from .capture import fuse_capture, render_frames
 from .inventory import SceneObject, mat
 from .labels import LABEL_RADIUS, label_points, part_table
 from .layout import KINDS, Layout, View, build_layout
-from .noise import CaptureNoise, drift_poses, noisy_colour, noisy_depth
+from .noise import CaptureNoise, drift_poses
 from .parts import box_between
 from .queries import build_queries
 
@@ -167,7 +168,7 @@ def generate_floor(out: str | Path, rooms: int = 2, seed: int = 0, fusion: Fusio
     OVAF_SYNTHETIC_FRAMES (frames per room) and OVAF_SYNTHETIC_WIDTH apply as for the room families."""
     from tqdm import tqdm
 
-    from . import MIN_SAMPLES, _env_default, _png
+    from . import _env_default
     from ..store import write_scene
 
     if width == 640 and height == 480 and os.environ.get("OVAF_SYNTHETIC_WIDTH"):
@@ -189,27 +190,16 @@ def generate_floor(out: str | Path, rooms: int = 2, seed: int = 0, fusion: Fusio
     true_poses = camera_path(layout.views, n, rng)
     poses = drift_poses(true_poses, rng, noise)
     lights = np.array([r["light"] for r in records])
-    colour, depth_mm, extra = [], [], {}
-    for i in tqdm(range(n), desc=f"rendering floor ({rooms} rooms)", unit="frame", disable=None if progress else True):
+
+    def light_of_room(i: int) -> None:  # each room is lit by its own light
         cam = true_poses[i][:3, 3]
         inside = [j for j, r in enumerate(records) if r["offset"][0] <= cam[0] <= r["offset"][0] + r["size"][0]
                   and cam[1] >= 0]
-        j = inside[0] if inside else int(np.argmin(np.abs(lights[:, 0] - cam[0])))
-        renderer.light = lights[j]
-        r = renderer.render(true_poses[i], K)
-        depth_mm.append(noisy_depth(r, rng, noise))
-        colour.append(noisy_colour(r, rng, noise))
-        extra[f"gt/{i:06d}.part.png"] = _png((r.part + 1).astype(np.uint16))
-        extra[f"gt/{i:06d}.instance.png"] = _png((r.instance + 1).astype(np.uint16))
+        renderer.light = lights[inside[0] if inside else int(np.argmin(np.abs(lights[:, 0] - cam[0])))]
 
-    def frame(i: int) -> Frame:
-        return Frame(i, colour[i], depth_mm[i].astype(np.float32) / 1000.0, poses[i], K, K, name=f"{i:06d}")
-
-    loaders = [lambda i=i: frame(i) for i in range(n)]
-    min_count = max(1, int(round(MIN_SAMPLES * width * height / (640 * 480))))
-    cloud = fuse_frames((f() for f in loaders), fusion, min_count=min_count)
-    if len(cloud) == 0:
-        raise OvafError("synthetic floor: no valid depth (frames too small?)")
+    loaders, extra = render_frames(renderer, true_poses, poses, K, rng, noise, f"rendering floor ({rooms} rooms)",
+                                   progress, light_of_room)
+    cloud = fuse_capture(loaders, fusion, width, height, "synthetic floor")
     part_ids = label_points(renderer, cloud.xyz)
     room_of = _room_of(parts, objects_meta, layout, records)
     for p in parts:
