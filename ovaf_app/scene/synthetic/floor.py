@@ -28,7 +28,7 @@ from ..fusion import FusionConfig
 from ..model import Scene
 from .camera import camera_path, intrinsics
 from .capture import fuse_capture, render_frames
-from .inventory import SceneObject, mat
+from .objects import SceneObject, mat
 from .labels import LABEL_RADIUS, label_points, part_table
 from .layout import KINDS, Layout, View, build_layout
 from .noise import CaptureNoise, drift_poses
@@ -113,7 +113,7 @@ def floor_layout(seed: int, rooms: int) -> tuple[Layout, list[dict[str, Any]], l
         pieces.append(box_between((xd - DOOR_W / 2, -WALL_T, DOOR_H), (xd + DOOR_W / 2, 0.0, H + WALL_T)))
         edge = xd + DOOR_W / 2
     pieces.append(box_between((edge, -WALL_T, 0.0), (total_w + WALL_T, 0.0, H + WALL_T)))
-    from .inventory import Piece
+    from .objects import Piece
 
     floor_mat = mat((0.5, 0.48, 0.45), "speckle", 0.1)
     corridor = SceneObject("corridor", [Piece(m, floor_mat if j == 0 else wall) for j, m in enumerate(pieces)],

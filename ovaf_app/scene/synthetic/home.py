@@ -12,7 +12,7 @@ import numpy as np
 
 from . import home_inventory as hi
 from . import inventory as inv
-from .inventory import Piece, SceneObject, mat
+from .objects import Piece, SceneObject, mat
 from .layout import Layout, _on_wall, _pick, _room, _view, shifted
 from .parts import box_between
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .inventory import BLACK_PLASTIC, STEEL, Piece, SceneObject, _bar_handle, mat
+from .objects import BLACK_PLASTIC, STEEL, Piece, SceneObject, bar_handle, mat
 from .parts import box, box_between, cylinder, ellipsoid, frustum, merge, rot_x, tube
 
 # (object, part) -> (affordance, description): the labels.json entries of the home family's parts.
@@ -158,7 +158,7 @@ def wardrobe(colour: str = "white", w: float = 1.0, d: float = 0.6, h: float = 2
     for slot, s in enumerate((-1, 1)):
         x0, x1 = (-w / 2 + 0.003, -0.002) if s < 0 else (0.002, w / 2 - 0.003)
         pieces.append(Piece(box_between((x0, y0, 0.05), (x1, y0 + 0.02, h - 0.01)), m, "door", slot))
-        pieces.append(Piece(_bar_handle(0.3, 0.014, 0.028, True).moved((s * 0.05, y0, 1.05)), STEEL, "handle", slot))
+        pieces.append(Piece(bar_handle(0.3, 0.014, 0.028, True).moved((s * 0.05, y0, 1.05)), STEEL, "handle", slot))
     return SceneObject("wardrobe", pieces, {"colour": colour})
 
 

@@ -7,85 +7,12 @@ front faces -y. `SceneObject.placed` moves it into the room. Pieces whose `part`
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .parts import (Mesh, box, box_between, cylinder, ellipsoid, frustum, merge, prism, rot_x, rot_z, torus,
+from .objects import BLACK_PLASTIC, BLADE, COLOURS, DARK_GLASS, STEEL, Material, Piece, SceneObject, bar_handle, mat
+from .parts import (box, box_between, cylinder, ellipsoid, frustum, merge, prism, rot_x, rot_z, torus,
                     tube)
-
-
-@dataclass(frozen=True)
-class Material:
-    """Surface appearance: base colour (sRGB 0..1), procedural texture, specular strength, depth dropout."""
-
-    colour: tuple[float, float, float]
-    texture: str = "plain"      # plain, wood, tiles, speckle, brushed, screen, keys, glass, fabric, paint, skin
-    specular: float = 0.05
-    dropout: float = 0.0        # extra chance a depth pixel on this surface is missing (shiny, dark)
-
-
-# Named colours (the words attribute queries use).
-COLOURS: dict[str, tuple[float, float, float]] = {
-    "white": (0.90, 0.90, 0.88), "black": (0.07, 0.07, 0.08), "red": (0.78, 0.10, 0.10),
-    "yellow": (0.96, 0.82, 0.18), "green": (0.20, 0.58, 0.24), "blue": (0.14, 0.32, 0.78),
-    "grey": (0.48, 0.49, 0.51), "silver": (0.74, 0.75, 0.77), "cream": (0.93, 0.88, 0.72),
-    "orange": (0.95, 0.48, 0.10), "brown": (0.45, 0.28, 0.16), "navy": (0.10, 0.14, 0.36),
-    "beige": (0.84, 0.76, 0.62), "light wood": (0.78, 0.62, 0.42), "dark wood": (0.40, 0.26, 0.15),
-    "teal": (0.10, 0.50, 0.52), "pink": (0.92, 0.55, 0.65), "purple": (0.45, 0.22, 0.60),
-}
-
-
-def mat(name_or_rgb, texture: str = "plain", specular: float = 0.05, dropout: float = 0.0) -> Material:
-    rgb = COLOURS[name_or_rgb] if isinstance(name_or_rgb, str) else tuple(float(c) for c in name_or_rgb)
-    return Material(rgb, texture, specular, dropout)
-
-
-STEEL = mat("silver", "brushed", 0.6, 0.08)
-BLADE = mat((0.62, 0.64, 0.67), "brushed", 0.8, 0.15)
-BLACK_PLASTIC = mat("black", "plain", 0.2)
-DARK_GLASS = mat((0.05, 0.06, 0.07), "glass", 0.7, 0.25)
-RUBBER = mat((0.12, 0.12, 0.12), "plain", 0.02)
-
-
-@dataclass(frozen=True)
-class Piece:
-    """One rendered mesh of an object; `part` names the labelled part it belongs to (None = structure).
-
-    Several pieces with the same (part, slot) form one part; `slot` tells apart parts of the same name
-    on one object instance (the four knobs of a stove).
-    """
-
-    mesh: Mesh
-    material: Material
-    part: str | None = None
-    slot: int = 0
-
-
-@dataclass
-class SceneObject:
-    """A named object made of pieces; `labelled` objects are in the inventory and carry part labels."""
-
-    name: str
-    pieces: list[Piece]
-    attributes: dict[str, str] = field(default_factory=dict)
-    labelled: bool = True
-
-    def placed(self, t, yaw_deg: float = 0.0) -> "SceneObject":
-        yaw = np.deg2rad(yaw_deg)
-        return SceneObject(self.name, [replace(p, mesh=p.mesh.moved(t, yaw)) for p in self.pieces],
-                           dict(self.attributes), self.labelled)
-
-    @property
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo = np.min([p.mesh.bounds[0] for p in self.pieces], axis=0)
-        hi = np.max([p.mesh.bounds[1] for p in self.pieces], axis=0)
-        return lo, hi
-
-    @property
-    def centre(self) -> np.ndarray:
-        lo, hi = self.bounds
-        return (lo + hi) / 2
 
 
 # (object, part) -> (affordance, description). Descriptions may use {colour} from the object's attributes.
@@ -146,18 +73,6 @@ INVENTORY: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 
-def _bar_handle(length: float, thick: float, standoff: float, vertical: bool) -> Mesh:
-    """A bar pull on two standoffs, mounted on a surface at y=0, protruding to -y, centred at the origin."""
-    bar_y = -standoff - thick / 2
-    if vertical:
-        bar = box((thick, thick, length), (0, bar_y, 0))
-        posts = [box((thick * 0.8, standoff, thick * 0.8), (0, -standoff / 2, s * (length / 2 - thick))) for s in (-1, 1)]
-    else:
-        bar = box((length, thick, thick), (0, bar_y, 0))
-        posts = [box((thick * 0.8, standoff, thick * 0.8), (s * (length / 2 - thick), -standoff / 2, 0)) for s in (-1, 1)]
-    return merge([bar] + posts)
-
-
 # ---------------------------------------------------------------------------------------------- kitchen
 def refrigerator(colour: str = "white", hinge_left: bool = True, w: float = 0.72, d: float = 0.68,
                  h: float = 1.80) -> SceneObject:
@@ -169,7 +84,7 @@ def refrigerator(colour: str = "white", hinge_left: bool = True, w: float = 0.72
         Piece(box_between((-w / 2, y0 + door_t, 0.0), (w / 2, d / 2, h)), body),
         Piece(box_between((-w / 2 + 0.02, y0 + 0.03, 0.0), (w / 2 - 0.02, y0 + door_t, 0.05)), BLACK_PLASTIC),
         Piece(box_between((-w / 2 + 0.004, y0, 0.055), (w / 2 - 0.004, y0 + door_t, h - 0.01)), body, "door"),
-        Piece(_bar_handle(0.32, 0.025, 0.02, True).moved((side * (w / 2 - 0.06), y0, 1.16)),
+        Piece(bar_handle(0.32, 0.025, 0.02, True).moved((side * (w / 2 - 0.06), y0, 1.16)),
               mat("grey", "brushed", 0.5, 0.05), "handle"),
     ]
     return SceneObject("refrigerator", pieces, {"colour": colour})
@@ -188,7 +103,7 @@ def microwave(colour: str = "silver", w: float = 0.50, d: float = 0.38, h: float
               mat((0.1, 0.35, 0.3), "plain", 0.4)),
         Piece(box_between((-w / 2 + 0.005, y0, 0.01), (door_x1, y0 + 0.02, h - 0.01)), casing, "door"),
         Piece(box_between((-w / 2 + 0.05, y0 - 0.002, 0.06), (door_x1 - 0.06, y0, h - 0.06)), DARK_GLASS, "door"),
-        Piece(_bar_handle(0.17, 0.02, 0.015, True).moved((door_x1 - 0.025, y0, h / 2)), mat("grey", "plain", 0.3),
+        Piece(bar_handle(0.17, 0.02, 0.015, True).moved((door_x1 - 0.025, y0, h / 2)), mat("grey", "plain", 0.3),
               "handle"),
     ]
     bx = (door_x1 + w / 2) / 2
@@ -207,7 +122,7 @@ def stove(colour: str = "white", w: float = 0.60, d: float = 0.60, h: float = 0.
               mat((0.1, 0.1, 0.11), "glass", 0.5)),
         # Oven door window and its bar handle (structure: the oven is not a labelled part here).
         Piece(box_between((-w / 2 + 0.08, y0 - 0.004, 0.22), (w / 2 - 0.08, y0, 0.55)), DARK_GLASS),
-        Piece(_bar_handle(0.45, 0.018, 0.03, False).moved((0, y0 - 0.004, 0.64)), STEEL),
+        Piece(bar_handle(0.45, 0.018, 0.03, False).moved((0, y0 - 0.004, 0.64)), STEEL),
         Piece(box_between((-w / 2 + 0.02, y0 - 0.006, 0.76), (w / 2 - 0.02, y0, 0.88)), mat("black", "plain", 0.3)),
     ]
     top = h + 0.025
@@ -233,14 +148,14 @@ def base_unit(front: Material, handle: Material, w: float = 0.60, d: float = 0.6
     cab = SceneObject("cabinet", [
         carcass,
         Piece(box_between((-w / 2 + 0.003, y0, 0.11), (w / 2 - 0.003, y0 + 0.02, door_top)), front, "door"),
-        Piece(_bar_handle(0.14, 0.012, 0.025, True).moved((side * (w / 2 - 0.05), y0, door_top - 0.1)), handle,
+        Piece(bar_handle(0.14, 0.012, 0.025, True).moved((side * (w / 2 - 0.05), y0, door_top - 0.1)), handle,
               "handle"),
     ], {"colour": front_name(front)})
     if not drawer:
         return [cab]
     dr = SceneObject("drawer", [
         Piece(box_between((-w / 2 + 0.003, y0, door_top + 0.006), (w / 2 - 0.003, y0 + 0.02, h - 0.004)), front, "front"),
-        Piece(_bar_handle(0.18, 0.012, 0.025, False).moved((0, y0, (door_top + h) / 2)), handle, "handle"),
+        Piece(bar_handle(0.18, 0.012, 0.025, False).moved((0, y0, (door_top + h) / 2)), handle, "handle"),
     ], {"colour": front_name(front)})
     return [cab, dr]
 
@@ -252,7 +167,7 @@ def wall_unit(front: Material, handle: Material, w: float = 0.60, d: float = 0.3
     return SceneObject("cabinet", [
         Piece(box_between((-w / 2, -d + 0.02, 0.0), (w / 2, 0.0, h)), mat((0.82, 0.8, 0.77))),
         Piece(box_between((-w / 2 + 0.003, -d, 0.003), (w / 2 - 0.003, -d + 0.02, h - 0.003)), front, "door"),
-        Piece(_bar_handle(0.14, 0.012, 0.025, True).moved((side * (w / 2 - 0.05), -d, 0.12)), handle, "handle"),
+        Piece(bar_handle(0.14, 0.012, 0.025, True).moved((side * (w / 2 - 0.05), -d, 0.12)), handle, "handle"),
     ], {"colour": front_name(front)})
 
 

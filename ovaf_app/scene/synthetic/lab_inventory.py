@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .inventory import _bar_handle, BLADE, front_name, mat, Material, Piece, SceneObject
+from .inventory import front_name
+from .objects import BLADE, Material, Piece, SceneObject, bar_handle, mat
 from .parts import box, box_between, cylinder, ellipsoid, merge, prism, rot_x, rot_y, torus
 
 
@@ -98,7 +99,7 @@ def tall_cabinet(front: Material, handle: Material, w: float = 0.80, d: float = 
     for slot, s in enumerate((-1, 1)):
         x0, x1 = (-w / 2 + 0.003, -0.002) if s < 0 else (0.002, w / 2 - 0.003)
         pieces.append(Piece(box_between((x0, y0, 0.06), (x1, y0 + 0.02, h - 0.01)), front, "door", slot))
-        pieces.append(Piece(_bar_handle(0.18, 0.012, 0.025, True).moved((s * 0.04, y0, 1.05)), handle, "handle", slot))
+        pieces.append(Piece(bar_handle(0.18, 0.012, 0.025, True).moved((s * 0.04, y0, 1.05)), handle, "handle", slot))
     return SceneObject("cabinet", pieces, {"colour": front_name(front)})
 
 
@@ -114,6 +115,6 @@ def drawer_pedestal(front: Material, handle: Material, n: int = 3, w: float = 0.
         z0 = z1 - hh + 0.006
         objs.append(SceneObject("drawer", [
             Piece(box_between((-w / 2 + 0.003, y0, z0), (w / 2 - 0.003, y0 + 0.02, z1)), front, "front"),
-            Piece(_bar_handle(0.14, 0.012, 0.025, False).moved((0, y0, z1 - 0.04)), handle, "handle"),
+            Piece(bar_handle(0.14, 0.012, 0.025, False).moved((0, y0, z1 - 0.04)), handle, "handle"),
         ], {"colour": front_name(front)}))
     return objs

@@ -12,7 +12,7 @@ import numpy as np
 
 from . import inventory as inv
 from . import lab_inventory as labinv
-from .inventory import Material, Piece, SceneObject, mat
+from .objects import STEEL, Material, Piece, SceneObject, mat
 from .parts import box_between, merge
 
 KINDS = ("kitchen", "lab", "home")
@@ -90,7 +90,7 @@ def kitchen(seed: int) -> Layout:
     walls = mat(_pick(rng, [(0.86, 0.84, 0.78), (0.78, 0.84, 0.86), (0.88, 0.82, 0.74), (0.8, 0.86, 0.78)]), "paint", 0.02)
     front_name = _pick(rng, ["white", "light wood", "navy", "green", "grey"])
     front = mat(front_name, "wood" if "wood" in front_name else "plain", 0.15)
-    handle = _pick(rng, [inv.STEEL, mat("black", "plain", 0.3)])
+    handle = _pick(rng, [STEEL, mat("black", "plain", 0.3)])
     worktop = mat(_pick(rng, [(0.2, 0.2, 0.21), (0.55, 0.53, 0.5), (0.82, 0.8, 0.76)]), "speckle", 0.3)
     objs: list[SceneObject] = [_room(size, floor, walls)]
 
@@ -142,7 +142,7 @@ def kitchen(seed: int) -> Layout:
     xs = centre["stove"]
     objs.append(SceneObject("hood", [Piece(merge([box_between((xs - 0.3, D - 0.5, 1.62), (xs + 0.3, D, 1.72)),
                                                   box_between((xs - 0.13, D - 0.26, 1.72), (xs + 0.13, D, H))]),
-                                           inv.STEEL)], labelled=False))
+                                           STEEL)], labelled=False))
 
     # On the counter: the microwave on one drawer unit; the kettle, a bottle and the knife (on a wall strip)
     # share the other.
@@ -218,7 +218,7 @@ def lab(seed: int) -> Layout:
     desk_colour = _pick(rng, ["white", "light wood", "grey"])
     front_name = _pick(rng, ["grey", "white", "blue", "light wood"])
     front = mat(front_name, "wood" if "wood" in front_name else "plain", 0.15)
-    handle = _pick(rng, [inv.STEEL, mat("black", "plain", 0.3)])
+    handle = _pick(rng, [STEEL, mat("black", "plain", 0.3)])
 
     # Desk 0 on the back wall: monitor, keyboard, mouse, mug; a drawer pedestal under its right end.
     dw, dd, dh = 1.6, 0.75, 0.74

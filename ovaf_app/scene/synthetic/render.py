@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model import Intrinsics
-from .inventory import Material
+from .objects import Material
 from .layout import Layout
 
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
