@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", choices=("arrows", "frames", "none"), default="arrows", help="grasp-target glyphs")
     p.add_argument("--size", default="1280x800", metavar="WxH", help="window size")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets of each answer to a Rerun file")
+    p.add_argument("--rerun-connect", metavar="ADDR", help="also stream each answer to a running Rerun viewer "
+                   "(PORT, HOST:PORT or rerun+http://HOST:PORT/proxy)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--timeout", type=float, default=600.0, help=argparse.SUPPRESS)
     p.add_argument("--repeat", type=int, default=0, help=argparse.SUPPRESS)  # bench: extra timed instructions
@@ -57,6 +59,10 @@ def validate(args: argparse.Namespace) -> None:
         raise OvafError(f"--threshold must be a finite number, got {args.threshold}")
     if args.timeout is not None and not args.timeout > 0:
         raise OvafError(f"--timeout must be > 0 seconds, got {args.timeout}")
+    if args.rerun_connect:
+        from ..rerun_tree import connect_url
+
+        connect_url(args.rerun_connect)  # a malformed address is refused before the window opens
     if args.query is not None and args.scene is not None and not args.field:
         raise OvafError("--query needs --field (the trained field that answers it)")
     outs = [Path(p) for p in (args.screenshot, args.report, args.rerun) if p]
@@ -122,4 +128,4 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, signal.SIG_DFL)
     with quiet_native():  # the renderer's banner and notes; the app's own errors still reach stderr
-        return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample)
+        return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample, args.rerun_connect)

@@ -24,5 +24,6 @@ def fusion_cache(store: SceneStore, labels: LabelSet, max_dist: float | None = N
     meta = {"scene_fingerprint": store.fingerprint, "text_encoder": labels.meta.get("text_encoder"),
             "visual_encoder": labels.meta.get("visual_encoder"),
             "field_variant": "object_fusion" if object_only else "fusion",
-            "aff_texts": list(labels.aff_texts), "dims": {h: int(v.basis.shape[0]) for h, v in heads.items()}}
+            "aff_texts": list(labels.aff_texts),
+            "aff_info": labels.meta.get("aff_info"), "dims": {h: int(v.basis.shape[0]) for h, v in heads.items()}}
     return FeatureCache(heads, meta)

@@ -112,6 +112,7 @@ def field_meta(store, labels: LabelSet, cfg: FieldConfig, bounds) -> dict[str, A
         "field_variant": cfg.variant,
         "bounds": [list(bounds[0]), list(bounds[1])],
         "aff_texts": list(labels.aff_texts),
+        "aff_info": labels.meta.get("aff_info"),  # per text: the object and part it was made for
     }
 
 
@@ -246,6 +247,7 @@ def compute_features(model: AffordanceField, xyz: np.ndarray, meta: dict[str, An
     cmeta = {k: meta.get(k) for k in ("scene_fingerprint", "text_encoder", "visual_encoder", "field_variant")}
     cmeta["dims"] = {h: model.dims[h] for h in model.heads}
     cmeta["aff_texts"] = meta.get("aff_texts")
+    cmeta["aff_info"] = meta.get("aff_info")
     return FeatureCache(heads, cmeta)
 
 

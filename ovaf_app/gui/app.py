@@ -23,8 +23,9 @@ __all__ = ["Automation", "Controller", "run_gui", "x_display_error"]
 
 def run_gui(scene: str | Path | None, field_path: str | Path | None, settings: Settings | None = None,
             automation: Automation | None = None, rerun: str | Path | None = None,
-            size: tuple[int, int] = (1280, 800), sample: str | None = None) -> int:
-    """Open the window and run the event loop until it closes; returns the exit code."""
+            size: tuple[int, int] = (1280, 800), sample: str | None = None, rerun_connect: str | None = None) -> int:
+    """Open the window and run the event loop until it closes; returns the exit code. Each answer is logged to
+    the Rerun file `rerun` and/or streamed to the viewer at `rerun_connect`."""
     prefetched = None
     if scene is not None:  # read the cloud while Open3D loads and starts
         prefetched = Future()
@@ -34,7 +35,7 @@ def run_gui(scene: str | Path | None, field_path: str | Path | None, settings: S
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     app = o3d.visualization.gui.Application.instance
     app.initialize()
-    ctl = Controller(scene, field_path, settings, automation, rerun, size, sample, prefetched)
+    ctl = Controller(scene, field_path, settings, automation, rerun, size, sample, prefetched, rerun_connect)
     app.run()
     return ctl.exit_code
 

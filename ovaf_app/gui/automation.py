@@ -194,8 +194,8 @@ class Harness:
             ctl.report.update(query=res.query, threshold=float(res.threshold), mode=res.mode,
                               selected=int(len(res.selected)), highlighted=int(hl.sum()),
                               regions=[{"score": float(r.score), "points": int(len(r.point_indices)),
-                                        "affordance": r.target.affordance if r.target else None}
-                                       for r in res.regions])
+                                        "affordance": r.target.affordance if r.target else None, "part": r.part}
+                                       for r in res.regions], labels=ctl.cloud_view.labels_shown())
         exports = ctl.report.setdefault("exports", []) if a.export_dir is not None and ans is not None else None
         steps: list[Callable[[Callable[[], None]], None]] = []
         if exports is not None:

@@ -9,7 +9,6 @@ the same code paths (automation.py).
 """
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
 import time
@@ -24,8 +23,9 @@ from ..errors import OvafError
 from ..render import views
 from ..render.colors import point_colors, selected_indices
 from ..render.geometry import target_meshes
-from . import screen
+from ..render.layout import region_label
 from .automation import Automation, Harness
+from .exports import Exports
 from .model import Answer, Loaded, SessionModel
 from .settings import COLOR_MODES, TARGET_STYLES, THRESHOLD_MODES, Settings
 from .view3d import CloudView
@@ -33,10 +33,11 @@ from .window import MainWindow
 from .worker import Worker
 
 
-class Controller:
+class Controller(Exports):
     def __init__(self, scene: str | Path | None, field_path: str | Path | None, settings: Settings | None = None,
                  automation: Automation | None = None, rerun: str | Path | None = None,
-                 size: tuple[int, int] = (1280, 800), sample: str | None = None, prefetched: Future | None = None):
+                 size: tuple[int, int] = (1280, 800), sample: str | None = None, prefetched: Future | None = None,
+                 rerun_connect: str | None = None):
         import open3d as o3d
 
         self.gui = o3d.visualization.gui
@@ -45,6 +46,7 @@ class Controller:
         self.settings.validate()
         self.model = SessionModel()
         self.rerun = Path(rerun) if rerun else None
+        self.rerun_connect = rerun_connect  # a Rerun viewer's address: each answer is streamed to it too
         self.exit_code = 0
         self.report: dict[str, Any] = {"enter_to_drawn_ms": [], "query_ms": [], "apply_ms": []}
         self.closed = False
@@ -55,7 +57,7 @@ class Controller:
         self.harness = Harness(self, automation) if automation is not None else None
 
         self.view = MainWindow(self.app, self, size)
-        self.cloud_view = CloudView(self.app, self.view.window, self.view.widget3d)
+        self.cloud_view = CloudView(self.app, self.view.window, self.view.widget3d, self.view.inset3d)
         self.worker = Worker(lambda cb: self.app.post_to_main_thread(self.view.window, self.guard(cb)))
         self.apply_settings()
         if sample is not None:
@@ -82,6 +84,10 @@ class Controller:
             self.cloud_view.set_point_size(s.point_size)
             self._recolor()
             self.cloud_view.show_targets(target_meshes(ans.result if ans else None, s.target_style))
+            if ans is not None and ans.close is not None and s.color_mode == "highlight":
+                self.cloud_view.show_context(ans.result, ans.close)  # the answer in context, as `render` shows it
+            else:
+                self.cloud_view.hide_context()
         thr = None if ans is None else (self._threshold() if self._threshold() is not None else ans.result.threshold)
         self.view.show_histogram(ans.result.scores if ans else None, thr)
         self.view.window.post_redraw()
@@ -103,8 +109,7 @@ class Controller:
         items = []
         if ans is not None:
             for rank, r in enumerate(ans.result.regions, 1):
-                aff = f"  {r.target.affordance}" if r.target is not None and r.target.affordance else ""
-                items.append(f"#{rank}  {r.score:.3f}  {len(r.point_indices):,} pts{aff}")
+                items.append(f"{region_label(ans.result, rank - 1)}  {r.score:.3f}  {len(r.point_indices):,} pts")
         self.view.show_regions(items)
 
     # --- loading ---------------------------------------------------------------------------------
@@ -179,7 +184,8 @@ class Controller:
             self.harness.enter_time = t_enter
         engine, thr = self.model.engine, self._threshold()
         self.status(f"Running {text!r} ...")
-        self.worker.submit("query", lambda: self.model.run_query(engine, text, thr, t_enter),
+        sizes = self._view_sizes()
+        self.worker.submit("query", lambda: self.model.run_query(engine, text, thr, t_enter, sizes),
                            lambda ans: self._on_answer(ans, follow=self.settings.follow_answer), self.on_error)
 
     def _on_answer(self, ans: Answer, follow: bool = False) -> None:
@@ -197,12 +203,17 @@ class Controller:
                     f"threshold {thr if thr is not None else r.threshold:.3f} ({r.mode}). "
                     f"Query {ans.query_ms:.0f} ms (encode {t.get('encode', 0):.0f}, similarity {t.get('similarity', 0):.0f}, "
                     f"regions {t.get('regions', 0):.0f}, targets {t.get('targets', 0):.0f}), display {apply_ms:.0f} ms")
-        if self.rerun is not None:
-            store, results, path = self.model.store, [r], self.rerun
-            self.worker.submit("rerun", lambda: SessionModel.write_rerun(path, store, results), lambda p: None,
+        if self.rerun is not None or self.rerun_connect:
+            store, results, path, addr = self.model.store, [r], self.rerun, self.rerun_connect
+            self.worker.submit("rerun", lambda: SessionModel.write_rerun(path, store, results, addr), lambda p: None,
                                self.on_error)
-        if follow and r.regions:
-            self.fly_to_region(0, steps=1 if self.harness is not None else 12)
+        if follow and r.regions:  # highlight: back to the room's overview (the inset has the close-up)
+            steps = 1 if self.harness is not None else 12
+            if ans.overview is not None and self.settings.color_mode == "highlight":
+                cam = ans.overview
+                self.cloud_view.fly_to(cam, cam.eye + cam.forward * np.linalg.norm(r.regions[0].centroid - cam.eye), steps)
+            else:
+                self.fly_to_region(0, steps=steps)
         if self.harness:
             self.harness.on_answer(ans)
         self.view.window.post_redraw()
@@ -233,8 +244,8 @@ class Controller:
     def _requery(self) -> None:
         ans = self.model.answer
         if ans is not None:
-            engine, thr, text = self.model.engine, self._threshold(), ans.result.query
-            self.worker.submit("query", lambda: self.model.run_query(engine, text, thr, time.perf_counter()),
+            engine, thr, text, sizes = self.model.engine, self._threshold(), ans.result.query, self._view_sizes()
+            self.worker.submit("query", lambda: self.model.run_query(engine, text, thr, time.perf_counter(), sizes),
                                self._on_answer, self.on_error)
 
     def on_color_mode(self, text: str, index: int) -> None:
@@ -256,6 +267,11 @@ class Controller:
         self.apply_settings()
 
     # --- camera ---------------------------------------------------------------------------------
+    def _view_sizes(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(width, height) of the main view and of the inset, for the cameras of an answer."""
+        f = self.view.inset3d.frame
+        return self.cloud_view.size(), (max(f.width, 64), max(f.height, 64))
+
     def on_region_selected(self, value: str, is_double_click: bool) -> None:
         ans = self.model.answer
         i = self.view.regions.selected_index
@@ -304,51 +320,6 @@ class Controller:
             self.view.show_pick("\n".join(lines))
         if on_done:
             on_done(info)
-
-    # --- exports --------------------------------------------------------------------------------
-    def result_now(self):
-        """The current answer, with a manual threshold applied to its selection."""
-        if self.model.answer is None:
-            raise OvafError("nothing to export yet: run an instruction first")
-        r = self.model.answer.result
-        thr = self._threshold()
-        if thr is None:
-            return r
-        return dataclasses.replace(r, threshold=float(thr), selected=selected_indices(r, thr), mode="manual")
-
-    def export_region(self, path: str | Path) -> Path:
-        from ..query.export import write_region_ply
-        out = write_region_ply(Path(path), self.model.store, self.result_now(), force=True)
-        self.status(f"Wrote {out}")
-        return out
-
-    def export_targets(self, path: str | Path) -> Path:
-        from ..query.export import write_targets_json
-        out = write_targets_json(Path(path), [self.result_now()], self.model.store, force=True)
-        self.status(f"Wrote {out}")
-        return out
-
-    def save_screenshot(self, path: str | Path, on_done: Callable[[Path], None] | None = None) -> None:
-        """Save the window as PNG once pending frames are drawn (a few redraws are posted first)."""
-        path, window = Path(path), self.view.window
-
-        def grab() -> None:
-            screen.capture(self.app, window, self.view.widget3d, lambda img, cam: self.guard(finish)(img, cam))
-
-        def finish(img: np.ndarray, camera: dict) -> None:
-            from ..render.offscreen import write_png
-            self.last_screenshot_camera = camera
-            out = write_png(path, np.ascontiguousarray(img[..., :3]), force=True)
-            self.status(f"Wrote {out}")
-            if on_done:
-                on_done(out)
-
-        def redraws() -> None:
-            for _ in range(12):
-                self.app.post_to_main_thread(window, window.post_redraw)
-                time.sleep(0.08)
-            self.app.post_to_main_thread(window, self.guard(grab))
-        threading.Thread(target=redraws, daemon=True).start()
 
     # --- the ACTIONS of the menu and the buttons (window.ACTIONS) ---------------------------------
     def ask_export_region(self) -> None:

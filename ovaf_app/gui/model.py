@@ -31,6 +31,8 @@ class Answer:
     query_ms: float
     threshold: float | None = None  # the manual override it was computed with
     timings: dict[str, float] = field(default_factory=dict)
+    overview: object | None = None  # views.Camera of the room for the main view (the answer in context) ...
+    close: object | None = None     # ... and of the best region for the inset; None without a region
 
 
 class SessionModel:
@@ -67,12 +69,21 @@ class SessionModel:
         engine.warm_up()  # first-call costs (models, kernels, allocations) paid here, not on the user's first Enter
         return engine
 
-    def run_query(self, engine, text: str, threshold: float | None, enter_time: float) -> Answer:
+    def run_query(self, engine, text: str, threshold: float | None, enter_time: float,
+                  sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Answer:
+        """The answer, with the overview and close-up cameras (render's inset layout) for the main view's and
+        the inset's `sizes` (width, height) when given."""
         if engine is None:
             raise OvafError("no field loaded: open a field (File > Open field...) to run instructions")
         t0 = time.perf_counter()
         result = engine.run([text], threshold=threshold)[0]
-        return Answer(result, enter_time, (time.perf_counter() - t0) * 1e3, threshold, dict(result.timing_ms))
+        ans = Answer(result, enter_time, (time.perf_counter() - t0) * 1e3, threshold, dict(result.timing_ms))
+        if sizes is not None and result.regions:
+            from ..render.views import overview_camera, region_camera
+
+            ans.overview = overview_camera(self.store, *sizes[0])
+            ans.close = region_camera(self.store, result.regions[0].point_indices, *sizes[1])
+        return ans
 
     def nearest_point(self, xyz: np.ndarray) -> tuple[int, float]:
         """Index of the cloud point nearest a picked world position, and its distance."""
@@ -92,9 +103,10 @@ class SessionModel:
             return None
 
     @staticmethod
-    def write_rerun(path: Path, store: SceneStore, results: list[QueryResult]) -> Path:
+    def write_rerun(path: Path | None, store: SceneStore, results: list[QueryResult],
+                    connect: str | None = None) -> Path | None:
         from ..render.rerun_log import write_recording
-        return write_recording(path, store, results, force=True)
+        return write_recording(path, store, results, force=True, connect=connect)
 
     def describe(self, engine, index: int, k: int = 5) -> list[tuple[str, float]]:
         if engine is None:

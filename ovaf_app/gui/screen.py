@@ -60,10 +60,11 @@ def grab_window(window) -> np.ndarray | None:
     return np.asarray(shot.convert("RGB").crop((x0, y0, x1, y1)))
 
 
-def capture(app, window, widget3d, done: Callable[[np.ndarray, dict], None]) -> None:
+def capture(app, window, widget3d, done: Callable[[np.ndarray, dict], None], inset3d=None) -> None:
     """`done(image, camera)` on the GUI thread: the window's pixels from the X server (else the 3D view alone,
     rendered offscreen) and the 3D view's camera: OpenGL `view` and `projection` matrices and the
-    `viewport` [x, y, width, height] of the 3D view in that image."""
+    `viewport` [x, y, width, height] of the 3D view in that image; with a visible `inset3d` (and the window's
+    pixels), `camera["inset"]` holds the same for the inset view."""
     view, proj = camera_matrices(widget3d)
     wf = widget3d.frame
     camera = {"view": view.tolist(), "projection": proj.tolist()}
@@ -74,7 +75,15 @@ def capture(app, window, widget3d, done: Callable[[np.ndarray, dict], None]) -> 
             lambda im: app.post_to_main_thread(window, lambda: done(np.asarray(im), camera)))
         return
     of = window.os_frame
-    camera["viewport"] = [wf.x + min(of.x, 0), wf.y + min(of.y, 0), wf.width, wf.height]
+    for key, widget in (("", widget3d), ("inset", inset3d)):
+        if widget is None or not widget.visible:
+            continue
+        f = widget.frame
+        cam = camera if not key else camera.setdefault(key, {})
+        if key:
+            v, p = camera_matrices(widget)
+            cam.update(view=v.tolist(), projection=p.tolist())
+        cam["viewport"] = [f.x + min(of.x, 0), f.y + min(of.y, 0), f.width, f.height]
     done(img, camera)
 
 

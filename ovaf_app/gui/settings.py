@@ -22,7 +22,7 @@ class Settings:
     manual_threshold: float = 0.5
     target_style: str = "arrows"
     point_size: int = 3
-    follow_answer: bool = True   # a new answer flies the camera to its best region
+    follow_answer: bool = True   # a new answer flies the camera to it (highlight: to the overview, with the inset)
 
     def threshold_override(self) -> float | None:
         """The threshold to apply over the query's own (None = the query's automatic one)."""

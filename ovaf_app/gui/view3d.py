@@ -1,5 +1,10 @@
 """The 3D view's content: the cloud (a tensor point cloud updated in place), the grasp-target glyphs,
-the camera (look-at, animated flights) and depth picking (render_to_depth_image + unproject)."""
+the camera (look-at, animated flights) and depth picking (render_to_depth_image + unproject).
+
+An answer in highlight mode is shown in context, as `render` draws it (render/layout.py): the main view is the
+room's overview with the best region's box and the regions' labels (layout.region_label), and the inset view
+(a second SceneWidget at layout.inset_box of the main view) is the close-up (views.region_camera), with the
+same cloud, colours and glyphs. The inset's copy of the cloud is uploaded on the first answer only."""
 from __future__ import annotations
 
 import threading
@@ -8,59 +13,118 @@ from typing import Callable
 
 import numpy as np
 
+from ..query.result import QueryResult
 from ..render import views
 from ..render.colors import srgb_to_linear
-from ..render.geometry import material
+from ..render.geometry import box_outline, material
+from ..render.layout import FRAME_RGB, MAX_LABELS, region_corners, region_label
 
 CLOUD = "cloud"
+BOX = "answer_box"
 PICK_RADIUS_PX = 8  # Ctrl-click: take the drawn point nearest the cursor within this many pixels
 
 
 class CloudView:
-    def __init__(self, app, window, widget3d):
+    def __init__(self, app, window, widget3d, inset3d):
         import open3d as o3d
 
-        self.o3d, self.app, self.window, self.widget3d = o3d, app, window, widget3d
+        self.o3d, self.app, self.window, self.widget3d, self.inset3d = o3d, app, window, widget3d, inset3d
         self.rendering = o3d.visualization.rendering
         self.geom = None       # the displayed tensor point cloud
         self._n_targets = 0
         self._fly_gen = 0
+        self._inset_cloud = False  # whether the inset holds (a copy of) the cloud
+        self._context = None       # the result the labels, box and inset camera show
+        self._labels: list = []    # the main view's Label3Ds
 
     @property
     def scene(self):
         return self.widget3d.scene
 
+    def _scenes(self) -> list:
+        """The scenes that show the cloud: the main view's, and the inset's once it has a copy."""
+        return [self.scene] + ([self.inset3d.scene] if self._inset_cloud else [])
+
     def show_cloud(self, geom, cam: views.Camera, point_size: float) -> None:
         """Replace everything shown by `geom` (colours already set), seen from `cam`."""
-        self.scene.clear_geometry()
-        self._n_targets = 0
+        self.hide_context()
+        for scene in self._scenes():
+            scene.clear_geometry()
+        self._n_targets, self._inset_cloud, self._point_size = 0, False, point_size
         self.geom = geom
         self.scene.add_geometry(CLOUD, geom, material(point_size=point_size))
         self.widget3d.setup_camera(50.0, self.scene.bounding_box, self.scene.bounding_box.get_center())
         self.look(cam)
 
     def clear(self) -> None:
-        self.scene.clear_geometry()
+        self.hide_context()
+        for scene in self._scenes():
+            scene.clear_geometry()
         self.geom = None  # free the cloud's tensors before Open3D's exit-time leak check
 
     def set_point_size(self, size: float) -> None:
-        self.scene.modify_geometry_material(CLOUD, material(point_size=size))
+        self._point_size = size
+        for scene in self._scenes():
+            scene.modify_geometry_material(CLOUD, material(point_size=size))
 
     def set_colours(self, colours_u8: np.ndarray) -> None:
         """Per-point display colours (N,3) uint8, sRGB."""
         self.geom.point.colors = self.o3d.core.Tensor(srgb_to_linear(colours_u8))
-        self.scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
+        for scene in self._scenes():
+            scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
 
     def colours_linear(self) -> np.ndarray:
         """The colours the cloud is drawn with (N,3) float, linear."""
         return np.asarray(self.geom.point.colors.numpy())
 
     def show_targets(self, meshes: list) -> None:
-        for i in range(self._n_targets):
-            self.scene.remove_geometry(f"target{i}")
-        for i, m in enumerate(meshes):
-            self.scene.add_geometry(f"target{i}", m, material())
+        for scene in self._scenes():
+            for i in range(self._n_targets):
+                scene.remove_geometry(f"target{i}")
+            for i, m in enumerate(meshes):
+                scene.add_geometry(f"target{i}", m, material())
         self._n_targets = len(meshes)
+
+    # --- the answer in context ---------------------------------------------------------------------
+    def show_context(self, result: QueryResult, close: views.Camera) -> None:
+        """Box and labels of `result` in the main view, and the inset seen from `close` (a no-op when they
+        already show this result)."""
+        if self._context is result and self.inset3d.visible:
+            return
+        self.hide_context()
+        if not self._inset_cloud:  # first answer: the inset gets its copy of the cloud (colours as shown)
+            self.inset3d.scene.add_geometry(CLOUD, self.geom, material(point_size=self._point_size))
+            self._inset_cloud = True
+        line = material("unlitLine")
+        line.line_width = 2.0
+        self.scene.add_geometry(BOX, box_outline(region_corners(result.regions[0]), FRAME_RGB), line)
+        for rank, reg in enumerate(result.regions[:MAX_LABELS]):  # (Open3D 0.19 draws no labels in the inset)
+            label = self.widget3d.add_3d_label(np.asarray(reg.centroid, np.float32), region_label(result, rank))
+            label.color = self.o3d.visualization.gui.Color(*(c / 255 for c in FRAME_RGB))
+            self._labels.append(label)
+        bbox = self.scene.bounding_box
+        vfov = float(np.degrees(2 * np.arctan(close.height / 2 / close.K[1, 1])))
+        self.inset3d.setup_camera(vfov, bbox, bbox.get_center())
+        centre = close.eye + close.forward * 1.0
+        self.inset3d.look_at(centre.astype(np.float32), close.eye.astype(np.float32), close.up.astype(np.float32))
+        self.inset3d.visible = True
+        self._context = result
+        self.window.set_needs_layout()
+
+    def hide_context(self) -> None:
+        for label in self._labels:
+            self.widget3d.remove_3d_label(label)
+        self._labels = []
+        if self._context is not None and self.scene.has_geometry(BOX):
+            self.scene.remove_geometry(BOX)
+        self._context = None
+        if self.inset3d.visible:
+            self.inset3d.visible = False
+            self.window.set_needs_layout()
+
+    def labels_shown(self) -> list[str]:
+        """The texts of the region labels on screen (in the main view)."""
+        return [label.text for label in self._labels]
 
     def size(self) -> tuple[int, int]:
         """The view's size in pixels (at least 64 x 64, for cameras computed before the first layout)."""

@@ -10,6 +10,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..render.colors import BACKGROUND_O3D
+from ..render.layout import inset_box
 from .histogram import histogram_image
 from .settings import (COLOR_LABELS, COLOR_MODES, TARGET_LABELS, TARGET_STYLES, THRESHOLD_LABELS, THRESHOLD_MODES,
                        Settings)
@@ -51,11 +52,16 @@ class MainWindow:
         self.widget3d.scene = o3d.visualization.rendering.Open3DScene(w.renderer)
         self.widget3d.scene.set_background(list(BACKGROUND_O3D))
         self.widget3d.set_on_mouse(handler.on_mouse)
+        self.inset3d = gui.SceneWidget()  # the close-up of an answer (view3d.CloudView.show_context)
+        self.inset3d.scene = o3d.visualization.rendering.Open3DScene(w.renderer)
+        self.inset3d.scene.set_background(list(BACKGROUND_O3D))
+        self.inset3d.visible = False
         self.panel = gui.ScrollableVert(0.4 * em, gui.Margins(0.8 * em, 0.8 * em, 0.8 * em, 0.8 * em))
         for section in (self._instruction_section, self._threshold_section, self._display_section,
                         self._regions_section, self._histogram_section, self._actions_section, self._pick_section):
             section(self.panel)
         w.add_child(self.widget3d)
+        w.add_child(self.inset3d)  # after the main view: drawn over it
         w.add_child(self.panel)
         w.set_on_layout(self._on_layout)
         w.set_on_close(handler.on_close)
@@ -156,7 +162,9 @@ class MainWindow:
     def _on_layout(self, ctx) -> None:
         r = self.window.content_rect
         width = min(int(24 * self.em), r.width // 2)
-        self.widget3d.frame = self.gui.Rect(r.x, r.y, r.width - width, r.height)
+        self.widget3d.frame = f = self.gui.Rect(r.x, r.y, r.width - width, r.height)
+        x0, y0, x1, y1 = inset_box(f.width, f.height)  # where `render` puts its close-up
+        self.inset3d.frame = self.gui.Rect(f.x + x0, f.y + y0, x1 - x0, y1 - y0)
         self.panel.frame = self.gui.Rect(r.get_right() - width, r.y, width, r.height)
 
     # --- what the controller shows -------------------------------------------------------------------

@@ -240,6 +240,7 @@ class QueryEngine:
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
+        self._parts = vocab.part_names(cache.meta, self.knowledge)  # description -> part name
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
     def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
@@ -333,9 +334,9 @@ class QueryEngine:
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
-                    aff, sf3d = self._name_region(r.point_indices)
+                    aff, sf3d, part = self._name_region(r.point_indices)
                     r.target = grasp_target(r, xyz, normals, s, sel.threshold, self.views, aff, sf3d,
-                                            radius=self.radius)
+                                            radius=self.radius, part=part)
             t3 = time.perf_counter()
             timing = {**shared_ms, "threshold": (t1 - t0) * 1e3, "regions": (t2 - t1) * 1e3,
                       "targets": (t3 - t2) * 1e3}
@@ -395,13 +396,14 @@ class QueryEngine:
         order = np.argsort(-sims)[: max(1, int(k))]
         return [(int(i), entries[i][1], float(sims[i])) for i in order]
 
-    def _name_region(self, idx: np.ndarray) -> tuple[str, str]:
-        """(affordance, SceneFun3D label) of the vocabulary entry best matching a region's mean feature."""
+    def _name_region(self, idx: np.ndarray) -> tuple[str, str, str]:
+        """(affordance, SceneFun3D label, part name) of the vocabulary entry best matching a region's mean
+        feature; the part is the one that entry's description was written for (vocab.part_names)."""
         best = self._ranked(idx, 1)
         if not best:
-            return "", "exclude"
-        aff, _, sf3d = self._vocabulary()[0][best[0][0]]
-        return aff, sf3d
+            return "", "exclude", ""
+        aff, desc, sf3d = self._vocabulary()[0][best[0][0]]
+        return aff, sf3d, self._parts.get(desc, "")
 
 
 def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:

@@ -2,7 +2,8 @@
 
 All writes are atomic; an existing file is refused unless force=True (`--force`).
 - results JSON: {"results": [{"query", "threshold", "point_indices", "clusters", "targets", "timing_ms"}]}
-  with indices into the scene's cloud.ply; clusters best first; targets[i] belongs to clusters[i].
+  with indices into the scene's cloud.ply; clusters best first; targets[i] belongs to clusters[i]; each
+  cluster and target has "part", the part name the region was named as ("" when unknown).
 - region PLY: the whole cloud (scene layout) plus `score` (float) and `highlight` (uchar 1 = selected) and
   `region` (int, 1-based rank of the point's cluster, 0 = none); `write_region_only_ply` writes the
   selected points alone with the same properties.
@@ -37,7 +38,7 @@ def _f(x: float) -> float | None:
 def cluster_dict(r: Region, rank: int) -> dict[str, Any]:
     return {"point_indices": [int(i) for i in r.point_indices], "score": float(r.score), "rank": rank,
             "size": int(len(r.point_indices)), "centroid": [float(v) for v in r.centroid],
-            "extent": [float(v) for v in r.extent]}
+            "extent": [float(v) for v in r.extent], "part": r.part}
 
 
 def target_dict(r: Region, rank: int) -> dict[str, Any]:

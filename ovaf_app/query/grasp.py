@@ -120,7 +120,7 @@ def weighted_geometric_median(p: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def grasp_target(region: Region, xyz: np.ndarray, normals: np.ndarray, scores: np.ndarray, threshold: float,
                  views: FrameViews | None, affordance: str = "", scenefun3d_label: str = "",
-                 radius: float = 0.03) -> GraspTarget:
+                 radius: float = 0.03, part: str = "") -> GraspTarget:
     """The grasp target of one region (see the module docstring for the axes)."""
     idx = region.point_indices
     p = np.asarray(xyz[idx], np.float64)
@@ -153,4 +153,4 @@ def grasp_target(region: Region, xyz: np.ndarray, normals: np.ndarray, scores: n
     frame_id = views.best_frame(contact, normal) if views is not None else None
     return GraspTarget(position=contact, approach=pose[:3, 2].copy(), pose=pose, quaternion_xyzw=quat, width=width,
                        score=float(np.nanmean(scores[idx])) if len(idx) else 0.0, affordance=affordance,
-                       scenefun3d_label=scenefun3d_label, frame_id=frame_id)
+                       scenefun3d_label=scenefun3d_label, frame_id=frame_id, part=part)

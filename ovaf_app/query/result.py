@@ -18,6 +18,7 @@ class GraspTarget:
     affordance: str
     scenefun3d_label: str
     frame_id: int | None          # a frame that saw the region best, for the operator's reference
+    part: str = ""                # the part the region was named as ("refrigerator handle"; "" = unknown)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -26,7 +27,7 @@ class GraspTarget:
             "pose": np.asarray(self.pose, float).tolist(),
             "quaternion_xyzw": [float(x) for x in self.quaternion_xyzw],
             "width": float(self.width), "score": float(self.score), "affordance": self.affordance,
-            "scenefun3d_label": self.scenefun3d_label, "frame_id": self.frame_id,
+            "scenefun3d_label": self.scenefun3d_label, "frame_id": self.frame_id, "part": self.part,
         }
 
 
@@ -37,6 +38,11 @@ class Region:
     centroid: np.ndarray          # (3,)
     extent: np.ndarray            # (3,) axis-aligned size
     target: GraspTarget | None = None
+
+    @property
+    def part(self) -> str:
+        """The part the region was named as (by its target's naming; "" without a target)."""
+        return self.target.part if self.target is not None else ""
 
 
 @dataclass

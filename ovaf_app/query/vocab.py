@@ -1,7 +1,11 @@
-"""Affordance vocabulary for naming regions, and the SceneFun3D label of an affordance.
+"""Affordance vocabulary for naming regions, the part each entry describes, and the SceneFun3D label of an
+affordance.
 
 Sources, first found wins: the feature cache's own label texts (meta "aff_texts"), the affordance knowledge
 file (ovaf_app.perception.knowledge), else a small built-in list of generic part/affordance phrases.
+Part names ("refrigerator handle") of a description: the labels' own record of the detected object and part
+each text was made for (meta "aff_info", aligned with "aff_texts"), else the knowledge entry with that
+description, else none ("").
 """
 from __future__ import annotations
 
@@ -68,6 +72,30 @@ def _knowledge_entries(k: Any) -> list[tuple[str, str, str]]:
         for part in k.parts(obj):
             info = k.part_info(obj, part)
             out.append((info.affordance, info.description, info.scenefun3d or k.scenefun3d_label(info.affordance)))
+    return out
+
+
+def part_name(obj: str | None, part: str | None) -> str:
+    """`refrigerator`, `handle` -> "refrigerator handle"; the part alone when it already names its object."""
+    o = " ".join(str(obj or "").replace("_", " ").split())
+    p = " ".join(str(part or "").replace("_", " ").split())
+    if not p:
+        return o
+    return p if not o or p.startswith(o) else f"{o} {p}"
+
+
+def part_names(meta: dict[str, Any], knowledge: Any = None) -> dict[str, str]:
+    """Description -> part name, for every description whose (object, part) is known."""
+    out: dict[str, str] = {}
+    if knowledge is not None:
+        for obj in knowledge.objects:
+            for part in knowledge.parts(obj):
+                out.setdefault(knowledge.part_info(obj, part).description, part_name(obj, part))
+    texts, info = meta.get("aff_texts"), meta.get("aff_info")
+    if isinstance(texts, list) and isinstance(info, list) and len(info) == len(texts):
+        for t, rec in zip(texts, info):  # the labels' own record wins over the knowledge's guess
+            if isinstance(rec, dict) and rec.get("part") and isinstance(t, str):
+                out[t] = part_name(rec.get("object"), rec.get("part"))
     return out
 
 

@@ -61,6 +61,18 @@ def target_meshes(result: QueryResult | None, style: str = "arrows", max_targets
     return meshes
 
 
+def box_outline(corners: np.ndarray, rgb=(255, 255, 255)):
+    """The 12 edges of a box as a LineSet (draw with the unlitLine shader); `corners` as layout.region_corners
+    orders them (corner i's sign bits: x = i & 4, y = i & 2, z = i & 1)."""
+    import open3d as o3d
+
+    edges = [(i, i | b) for i in range(8) for b in (1, 2, 4) if not i & b]
+    m = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.asarray(corners, np.float64)),
+                             o3d.utility.Vector2iVector(np.array(edges, np.int32)))
+    m.paint_uniform_color(srgb_to_linear(np.array(rgb, np.uint8)).astype(np.float64))
+    return m
+
+
 def _pose(t: GraspTarget) -> np.ndarray:
     """The target's pose (z = approach, origin = contact), rebuilt from position + approach if degenerate."""
     pose = np.asarray(t.pose, np.float64).reshape(4, 4)

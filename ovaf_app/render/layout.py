@@ -3,14 +3,16 @@
 Layout "inset" (render_image(layout="inset")): the main picture is the whole scene from the front (overview_camera)
 with the highlight over the scene's dimmed colours, a frame around the best region and a leader line to the
 close-up, which is the auto view of the answer (region_camera) scaled to INSET_SCALE of the picture in its lower
-right corner. Regions are labelled "#rank affordance (SceneFun3D label)" in both, at their projected centroids.
+right corner. Regions are labelled "#rank part: affordance (SceneFun3D label)" in both, at their projected
+centroids. The GUI shows the same layout live (gui/view3d.py): its 3D view is the overview with these labels and the
+answer's box (`region_corners`), and a second 3D view placed at `inset_box` is the close-up.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from ..query.result import QueryResult
+from ..query.result import QueryResult, Region
 from .legend import ascii_text
 from .views import Camera
 
@@ -22,11 +24,14 @@ FRAME_RGB = (255, 255, 255)
 
 
 def region_label(result: QueryResult, rank: int) -> str:
-    """'#1 pull (hook_pull)': the region's rank (1 = best), affordance and SceneFun3D label when it has a target."""
+    """'#1 refrigerator handle: pull (hook_pull)': the region's rank (1 = best), the part it was named as, its
+    affordance and SceneFun3D label, as far as its target knows them ('#1 pull (hook_pull)' without a part)."""
     t = result.regions[rank].target
     name = ""
     if t is not None and (t.affordance or t.scenefun3d_label):
         name = f" {t.affordance or '?'}" + (f" ({t.scenefun3d_label})" if t.scenefun3d_label else "")
+    if t is not None and t.part:
+        name = f" {t.part}:{name}" if name else f" {t.part}"
     return ascii_text(f"#{rank + 1}{name}")
 
 
@@ -61,6 +66,13 @@ def draw_labels(img: np.ndarray, cam: Camera, result: QueryResult | None, scale:
     return anchors
 
 
+def region_corners(region: Region) -> np.ndarray:
+    """(8, 3) corners of the region's axis-aligned box; corner i has the sign bits (x, y, z) = (i & 4, i & 2, i & 1)."""
+    c = np.asarray(region.centroid, np.float64)
+    e = np.asarray(region.extent, np.float64) / 2
+    return c + np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * e
+
+
 def inset_box(width: int, height: int) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) of the close-up inset in a width x height picture (lower right corner)."""
     iw, ih = int(round(width * INSET_SCALE)), int(round(height * INSET_SCALE))
@@ -76,10 +88,7 @@ def compose(main: np.ndarray, main_cam: Camera, close: np.ndarray, close_cam: Ca
     # Frame the best region on the overview, and lead from it to the inset.
     frame = None
     if result.regions:
-        c = np.asarray(result.regions[0].centroid, np.float64)
-        e = np.asarray(result.regions[0].extent, np.float64) / 2
-        corners = c + np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * e
-        uv, z = main_cam.project(corners)
+        uv, z = main_cam.project(region_corners(result.regions[0]))
         if (z > 1e-6).all() and np.isfinite(uv).all():
             (u0, v0), (u1, v1) = uv.min(0), uv.max(0)
             pad = 10

@@ -29,7 +29,8 @@ def legend_lines(result: QueryResult | None, num_points: int, scene_name: str, m
     how = result.mode if threshold is None else "manual"
     lines.append(f"threshold {thr:.3f} ({how}): {n_sel:,} of {num_points:,} points")
     for rank, reg in enumerate(result.regions[:max_regions], 1):
-        extra = f"  {ascii_text(reg.target.affordance)}" if reg.target is not None and reg.target.affordance else ""
+        name = " ".join(x for x in (reg.part, reg.target.affordance if reg.target is not None else "") if x)
+        extra = f"  {ascii_text(name)}" if name else ""
         lines.append(f"#{rank}  score {reg.score:.3f}  {len(reg.point_indices):,} pts{extra}")
     if not result.regions:
         lines.append("no region above the threshold")

@@ -2,9 +2,9 @@
 `eval SCENE --field F --report OUT.html`).
 
 Contents: the scene's overview picture and facts; a summary table (one row per instruction: threshold, points,
-regions, best region's score and grasp target, and with ground truth IoU, precision, recall, hit/miss); per
-instruction its picture, its similarity histogram with the threshold marked, its regions with their scores and
-targets, and the ground-truth metrics when known. Every image is inline (JPEG/PNG data URIs); no scripts, no
+regions, best region's score, part name and grasp target, and with ground truth IoU, precision, recall, hit/miss); per
+instruction its picture, its similarity histogram with the threshold marked, its regions with their part names,
+scores and targets, and the ground-truth metrics when known. Every image is inline (JPEG/PNG data URIs); no scripts, no
 external resources. `hit` = the best region lies on the target part (eval's `correct`); `target` = its grasp
 contact lies on an acceptable part (eval's `target_hit`).
 """
@@ -141,7 +141,7 @@ def build_html(store: SceneStore, results: list[QueryResult], truth: list[dict |
                            f"{summary.get('target_accuracy', 0):.2f}", summary.get("n_queries", 0))) + "</tr></table>")
     gt = any(t is not None for t in truth)
     out.append("<h2>Summary</h2><table><tr><th>#</th><th>instruction</th><th>threshold</th><th>points</th>"
-               "<th>regions</th><th>best score mass</th><th>best target</th>"
+               "<th>regions</th><th>best score mass</th><th>best part</th><th>best target</th>"
                + ("<th>IoU</th><th>precision</th><th>recall</th><th>region</th><th>target</th>" if gt else "") + "</tr>")
     for i, (res, t) in enumerate(zip(results, truth)):
         best = res.regions[0] if res.regions else None
@@ -150,6 +150,7 @@ def build_html(store: SceneStore, results: list[QueryResult], truth: list[dict |
                f'<td class="num">{res.threshold:.3f} ({_e(res.mode)})</td>', f'<td class="num">{len(res.selected)}</td>',
                f'<td class="num">{len(res.regions)}</td>',
                f'<td class="num">{best.score:.3f}</td>' if best is not None else "<td>–</td>",
+               f'<td class="part">{_e(best.part or "?")}</td>' if best is not None else "<td>–</td>",
                f"<td>{_e(tg.affordance or '?')} ({_e(tg.scenefun3d_label)})</td>" if tg is not None else "<td>–</td>"]
         if gt:
             row += ([f'<td class="num">{_pct(t["iou"])}</td>', f'<td class="num">{_pct(t["precision"])}</td>',
@@ -170,11 +171,12 @@ def build_html(store: SceneStore, results: list[QueryResult], truth: list[dict |
             out.append(f"<p>IoU <b>{_pct(t['iou'])}</b>, precision {_pct(t['precision'])}, recall "
                        f"{_pct(t['recall'])}; best region {_hit(t['correct'])}; grasp target {_hit(t.get('target_hit'))}"
                        + (f" ({100 * dist:.1f} cm from the part)" if dist is not None else "") + "</p>")
-        out.append("</div><div><table><tr><th>rank</th><th>points</th><th>score mass</th><th>target</th>"
+        out.append("</div><div><table><tr><th>rank</th><th>part</th><th>points</th><th>score mass</th><th>target</th>"
                    "<th>contact (m)</th><th>width</th></tr>")
         for rank, reg in enumerate(res.regions):
             g = reg.target
-            cells = [f'<td class="num">{rank + 1}</td>', f'<td class="num">{len(reg.point_indices)}</td>',
+            cells = [f'<td class="num">{rank + 1}</td>', f'<td class="part">{_e(reg.part or "?")}</td>',
+                     f'<td class="num">{len(reg.point_indices)}</td>',
                      f'<td class="num">{reg.score:.3f}</td>']
             if g is not None:
                 p = g.position
@@ -185,7 +187,7 @@ def build_html(store: SceneStore, results: list[QueryResult], truth: list[dict |
                 cells += ["<td>–</td>"] * 3
             out.append("<tr>" + "".join(cells) + "</tr>")
         if not res.regions:
-            out.append('<tr><td colspan="6">no region</td></tr>')
+            out.append('<tr><td colspan="7">no region</td></tr>')
         out.append("</table></div></div>")
     out.append("</body></html>")
     return "\n".join(out)
