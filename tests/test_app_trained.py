@@ -94,3 +94,48 @@ def test_render_highlights_the_answer_and_nothing_above_an_unreachable_threshold
 
     assert highlighted(imgs["auto"]) > 30
     assert highlighted(imgs["none"]) == 0
+
+
+def test_answers_name_the_part_in_json_labels_and_report(tmp_path, trained_kitchen, answers):
+    """Each region carries the part it was named as: a new "part" key on clusters and targets (the older keys
+    unchanged), the render's labels ("#1 <part>: <affordance> (...)") and the report's region tables."""
+    from ovaf_app.query.vocab import part_names
+    from ovaf_app.render import layout, offscreen
+    from ovaf_app.render.report import build_html
+
+    store, res = answers
+    r = query_json(tmp_path, trained_kitchen)
+    best = r["clusters"][0]
+    assert "refrigerator" in best["part"] and best["part"] == res.regions[0].part
+    assert {"point_indices", "score", "rank", "size", "centroid", "extent"} <= set(best)
+    for t in r["targets"]:
+        assert t["part"] == r["clusters"][t["cluster"]]["part"] and "affordance" in t and "scenefun3d_label" in t
+    # The name comes from the labels' own record of each text; a cache without it falls back to the knowledge.
+    from ovaf_app.query.vocab import load_knowledge
+
+    meta = answers_engine_meta(trained_kitchen)
+    assert meta.get("aff_info")
+    desc = next(d for d, p in part_names(meta).items() if p == best["part"])
+    assert part_names({"aff_texts": meta["aff_texts"]}, load_knowledge())[desc] == best["part"]
+    label = layout.region_label(res, 0)
+    assert label.startswith(f"#1 {best['part']}: {res.regions[0].target.affordance}")
+    # The picture's labels show it: blanking the part name changes the picture.
+    try:
+        with_part, cam = offscreen.render_image(store, res, 480, 320, targets="none", legend=False, layout="inset")
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"no headless renderer: {exc}")
+    import dataclasses
+
+    blank = dataclasses.replace(res, regions=[dataclasses.replace(g, target=dataclasses.replace(g.target, part=""))
+                                              for g in res.regions])
+    without, _ = offscreen.render_image(store, blank, 480, 320, targets="none", legend=False, layout="inset")
+    differs = np.abs(with_part.astype(int) - without.astype(int)).max(-1) > 30
+    assert differs.sum() > 100   # the longer text
+    html = build_html(store, [res])
+    assert f'<td class="part">{best["part"]}</td>' in html
+
+
+def answers_engine_meta(trained_kitchen) -> dict:
+    from ovaf_app.field.features import FeatureCache, features_path_for
+
+    return FeatureCache.read_meta(features_path_for(trained_kitchen[1]))

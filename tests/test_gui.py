@@ -60,19 +60,31 @@ def _project(camera: dict, xyz: np.ndarray) -> tuple[np.ndarray, tuple[int, int,
     return np.stack([u[keep] + x0, v[keep] + y0], 1), (x0, y0, w, h)
 
 
+def _inset_mask(rep: dict, shape: tuple[int, ...]) -> np.ndarray:
+    """Screenshot pixels covered by the close-up inset (none when it was not shown)."""
+    out = np.zeros(shape[:2], bool)
+    inset = rep["screenshot_camera"].get("inset")
+    if inset:
+        x0, y0, w, h = inset["viewport"]
+        out[y0:y0 + h, x0:x0 + w] = True
+    return out
+
+
 def _assert_scene_shown(rep: dict, img: np.ndarray, store: SceneStore, min_cover: float = 0.05) -> None:
-    """The 3D view shows the cloud where its points project, and the background everywhere far from them;
-    the points cover at least `min_cover` of the view."""
+    """The 3D view shows the cloud where its points project, and the background everywhere far from them
+    (outside the close-up inset); the points cover at least `min_cover` of the view."""
     assert rep["points"] == len(store.cloud())
     px, (x0, y0, w, h) = _project(rep["screenshot_camera"], store.cloud().xyz)
     mask = np.zeros(img.shape[:2], np.uint8)
     mask[px[:, 1], px[:, 0]] = 1
+    mask[_inset_mask(rep, img.shape)] = 0
     differs = np.abs(img - BACKGROUND_RGB.astype(np.int16)).max(-1) > 8
     cloud = mask.astype(bool)
     assert cloud.sum() > min_cover * w * h, "the scene covers too little of the view"
     assert differs[cloud].mean() > 0.85, f"only {differs[cloud].mean():.0%} of the cloud's pixels are drawn"
     far = np.zeros_like(cloud)
     far[y0:y0 + h, x0:x0 + w] = cv2.dilate(mask, np.ones((9, 9), np.uint8))[y0:y0 + h, x0:x0 + w] == 0
+    far &= ~cv2.dilate(_inset_mask(rep, img.shape).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     assert (~differs[far]).mean() > 0.98, "points drawn where none project: not the reported camera"
     assert rep["first_frame_s"] > 0 and rep["first_frame_check"] in ("screen", "render")
 
@@ -93,14 +105,38 @@ def trained_field(oracle_scene, one_torch_thread) -> Path:
                         progress=False)
 
 
+def _assert_close_up(rep: dict, img: np.ndarray, selected_xyz: np.ndarray) -> None:
+    """The inset is the close-up of the answer, as `render` draws it: its highlight lies where the selected
+    points project under the inset's own camera, and covers more of it than the answer covers of the overview."""
+    inset = rep["screenshot_camera"].get("inset")
+    assert inset, "no close-up inset on screen"
+    cam = {"view": inset["view"], "projection": inset["projection"], "viewport": inset["viewport"]}
+    px, (x0, y0, w, h) = _project(cam, selected_xyz)
+    want = np.zeros(img.shape[:2], np.uint8)
+    want[px[:, 1], px[:, 0]] = 1
+    near = cv2.dilate(want, np.ones((9, 9), np.uint8)).astype(bool)
+    lit = np.zeros_like(near)
+    lit[y0:y0 + h, x0:x0 + w] = highlight_pixel_mask(img[y0:y0 + h, x0:x0 + w])
+    assert lit.sum() > 50 and lit[near].sum() >= 0.9 * lit.sum(), (lit.sum(), lit[near].sum())
+    mx, my, mw, mh = rep["screenshot_camera"]["viewport"]
+    overview = np.zeros_like(lit)
+    overview[my:my + mh, mx:mx + mw] = highlight_pixel_mask(img[my:my + mh, mx:mx + mw])
+    overview[y0:y0 + h, x0:x0 + w] = False
+    share, share_overview = lit.sum() / (w * h), overview.sum() / (mw * mh - w * h)
+    assert share > 1.5 * share_overview, (share, share_overview)  # the close-up is closer than the overview
+
+
 @pytest.mark.gui
 def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained_field, tmp_path):
     exports = tmp_path / "exports"
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
                         "--export", str(exports), "--targets", "none")  # no arrow hiding highlighted points
-    _assert_scene_shown(rep, img, oracle_scene, min_cover=0.001)  # a sparse cloud, seen from close by
+    _assert_scene_shown(rep, img, oracle_scene, min_cover=0.001)  # a sparse cloud
     # The window coloured exactly the selected points.
     assert rep["query"] == FRIDGE and rep["highlighted"] == rep["selected"] > 0 and rep["regions"]
+    # Each region is labelled in the view with its rank, part name and affordance (render's region_label).
+    assert rep["regions"][0]["part"] and rep["labels"][0].startswith(f"#1 {rep['regions'][0]['part']}: ")
+    assert rep["regions"][0]["affordance"] in rep["labels"][0]
     assert rep["enter_to_drawn_ms"] and rep["enter_to_drawn_ms"][0] > 0
     # The exported region PLY holds the selection; the highlight lies where those points project.
     cols = read_ply(exports / "region.ply")
@@ -112,6 +148,10 @@ def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained
     near = cv2.dilate(want, np.ones((5, 5), np.uint8)).astype(bool)  # point size 3, plus a pixel of rounding
     lit = np.zeros_like(near)
     lit[y0:y0 + h, x0:x0 + w] = highlight_pixel_mask(img[y0:y0 + h, x0:x0 + w])
+    inset = _inset_mask(rep, img.shape)
+    _assert_close_up(rep, img, oracle_scene.cloud().xyz[selected])
+    lit &= ~inset
+    want[inset] = 0
     assert lit.sum() >= 0.5 * want.sum() > 0, (lit.sum(), want.sum())
     assert lit[near].sum() >= 0.95 * lit.sum(), "highlighted pixels away from the selected points"
     assert lit[want.astype(bool)].mean() > 0.6, "selected points drawn without the highlight"
@@ -165,3 +205,47 @@ def test_gui_without_display_says_how_to_run_headless(oracle_scene):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "ovaf render" in lines[0] and "xvfb-run" in lines[0]
+
+
+@pytest.mark.gui
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server, stopped, leaves no footer
+def test_gui_streams_each_answer_to_a_rerun_viewer(trained_kitchen, tmp_path):
+    """`gui --rerun-connect ADDR` sends each answer, in the one entity tree, to a running viewer (Rerun's own
+    server saving what it receives stands in for it); the window labels the answer with its part name."""
+    pytest.importorskip("rerun")
+    import signal
+
+    from ovaf_app import rerun_tree as tree
+    from test_handoff import _free_port, _rrd, _wait_listening
+
+    scene, field = trained_kitchen
+    port, received = _free_port(), tmp_path / "viewer.rrd"
+    server = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(received)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    text = "take out some food from the refrigerator"
+    try:
+        _wait_listening(port, server)
+        rep, _ = _run_gui(tmp_path, scene, "--field", str(field), "--query", text,
+                          "--rerun-connect", f"127.0.0.1:{port}")
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(timeout=30)
+    assert "refrigerator" in rep["regions"][0]["part"] and rep["labels"][0].startswith("#1 ")
+    got = _rrd(received)
+    slug = tree.query_slug(text, 0)
+    n = len(SceneStore(scene).cloud())
+    assert len(got[f"/{tree.CLOUD}"]["Points3D:positions"][0]) == n
+    assert len(got[f"/{tree.query_entity(slug, tree.SCORES)}"]["score"][0]) == n
+    assert text in got[f"/{tree.panel_entity(slug, tree.LEGEND)}"]["TextDocument:text"][0][0]
+
+
+def test_gui_rerun_connect_bad_address_is_one_line_exit_2(trained_kitchen):
+    scene, field = trained_kitchen
+    proc = subprocess.run([sys.executable, "app.py", "gui", str(scene), "--field", str(field), "--rerun-connect",
+                           "not an address"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "--rerun-connect" in lines[0], proc.stderr

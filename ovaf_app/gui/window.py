@@ -54,7 +54,7 @@ class MainWindow:
         self.widget3d.set_on_mouse(handler.on_mouse)
         self.inset3d = gui.SceneWidget()  # the close-up of an answer (view3d.CloudView.show_context)
         self.inset3d.scene = o3d.visualization.rendering.Open3DScene(w.renderer)
-        self.inset3d.scene.set_background(list(BACKGROUND_O3D))
+        self.inset3d.scene.set_background([c + 0.04 for c in BACKGROUND_O3D[:3]] + [1.0])  # set off from the view
         self.inset3d.visible = False
         self.panel = gui.ScrollableVert(0.4 * em, gui.Margins(0.8 * em, 0.8 * em, 0.8 * em, 0.8 * em))
         for section in (self._instruction_section, self._threshold_section, self._display_section,
