@@ -105,11 +105,12 @@ def trained_field(oracle_scene, one_torch_thread) -> Path:
                         progress=False)
 
 
-def _assert_close_up(rep: dict, img: np.ndarray, selected_xyz: np.ndarray) -> None:
-    """The inset is the close-up of the answer, as `render` draws it: its highlight lies where the selected
-    points project under the inset's own camera, and covers more of it than the answer covers of the overview."""
+def _assert_overview_inset(rep: dict, img: np.ndarray, selected_xyz: np.ndarray) -> None:
+    """The inset is the room's overview with the answer marked (render's overview, the roles swapped with the
+    main view's close-up): its highlight lies where the selected points project under the inset's own camera,
+    and it shows the answer smaller than the main view does."""
     inset = rep["screenshot_camera"].get("inset")
-    assert inset, "no close-up inset on screen"
+    assert inset, "no overview inset on screen"
     cam = {"view": inset["view"], "projection": inset["projection"], "viewport": inset["viewport"]}
     px, (x0, y0, w, h) = _project(cam, selected_xyz)
     want = np.zeros(img.shape[:2], np.uint8)
@@ -117,13 +118,18 @@ def _assert_close_up(rep: dict, img: np.ndarray, selected_xyz: np.ndarray) -> No
     near = cv2.dilate(want, np.ones((9, 9), np.uint8)).astype(bool)
     lit = np.zeros_like(near)
     lit[y0:y0 + h, x0:x0 + w] = highlight_pixel_mask(img[y0:y0 + h, x0:x0 + w])
-    assert lit.sum() > 50 and lit[near].sum() >= 0.9 * lit.sum(), (lit.sum(), lit[near].sum())
+    assert lit.sum() > 20 and lit[near].sum() >= 0.9 * lit.sum(), (lit.sum(), lit[near].sum())
     mx, my, mw, mh = rep["screenshot_camera"]["viewport"]
-    overview = np.zeros_like(lit)
-    overview[my:my + mh, mx:mx + mw] = highlight_pixel_mask(img[my:my + mh, mx:mx + mw])
-    overview[y0:y0 + h, x0:x0 + w] = False
-    share, share_overview = lit.sum() / (w * h), overview.sum() / (mw * mh - w * h)
-    assert share > 1.5 * share_overview, (share, share_overview)  # the close-up is closer than the overview
+    main = np.zeros_like(lit)
+    main[my:my + mh, mx:mx + mw] = highlight_pixel_mask(img[my:my + mh, mx:mx + mw])
+    main[y0:y0 + h, x0:x0 + w] = False
+    def spread(mask: np.ndarray, area: int) -> float:  # the highlight's bounding box, as a share of the view
+        ys, xs = np.nonzero(mask)
+        return float(np.ptp(xs) * np.ptp(ys)) / area if len(xs) else 0.0
+    share, share_main = spread(lit, w * h), spread(main, mw * mh)
+    assert share_main > 1.5 * share, (share_main, share)  # the main view is the close-up
+    # The overview holds the whole answer: every selected point lands inside the inset.
+    assert len(px) == len(selected_xyz)
 
 
 @pytest.mark.gui
@@ -131,7 +137,7 @@ def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained
     exports = tmp_path / "exports"
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
                         "--export", str(exports), "--targets", "none")  # no arrow hiding highlighted points
-    _assert_scene_shown(rep, img, oracle_scene, min_cover=0.001)  # a sparse cloud
+    _assert_scene_shown(rep, img, oracle_scene, min_cover=0.001)  # a sparse cloud, seen from close by
     # The window coloured exactly the selected points.
     assert rep["query"] == FRIDGE and rep["highlighted"] == rep["selected"] > 0 and rep["regions"]
     # Each region is labelled in the view with its rank, part name and affordance (render's region_label).
@@ -149,7 +155,7 @@ def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained
     lit = np.zeros_like(near)
     lit[y0:y0 + h, x0:x0 + w] = highlight_pixel_mask(img[y0:y0 + h, x0:x0 + w])
     inset = _inset_mask(rep, img.shape)
-    _assert_close_up(rep, img, oracle_scene.cloud().xyz[selected])
+    _assert_overview_inset(rep, img, oracle_scene.cloud().xyz[selected])
     lit &= ~inset
     want[inset] = 0
     assert lit.sum() >= 0.5 * want.sum() > 0, (lit.sum(), want.sum())

@@ -84,8 +84,8 @@ class Controller(Exports):
             self.cloud_view.set_point_size(s.point_size)
             self._recolor()
             self.cloud_view.show_targets(target_meshes(ans.result if ans else None, s.target_style))
-            if ans is not None and ans.close is not None and s.color_mode == "highlight":
-                self.cloud_view.show_context(ans.result, ans.close)  # the answer in context, as `render` shows it
+            if ans is not None and ans.overview is not None and s.color_mode == "highlight":
+                self.cloud_view.show_context(ans.result, ans.overview)  # the answer in context (view3d.py)
             else:
                 self.cloud_view.hide_context()
         thr = None if ans is None else (self._threshold() if self._threshold() is not None else ans.result.threshold)
@@ -207,13 +207,8 @@ class Controller(Exports):
             store, results, path, addr = self.model.store, [r], self.rerun, self.rerun_connect
             self.worker.submit("rerun", lambda: SessionModel.write_rerun(path, store, results, addr), lambda p: None,
                                self.on_error)
-        if follow and r.regions:  # highlight: back to the room's overview (the inset has the close-up)
-            steps = 1 if self.harness is not None else 12
-            if ans.overview is not None and self.settings.color_mode == "highlight":
-                cam = ans.overview
-                self.cloud_view.fly_to(cam, cam.eye + cam.forward * np.linalg.norm(r.regions[0].centroid - cam.eye), steps)
-            else:
-                self.fly_to_region(0, steps=steps)
+        if follow and r.regions:  # the close-up (in highlight mode the inset shows the room's overview)
+            self.fly_to_region(0, steps=1 if self.harness is not None else 12)
         if self.harness:
             self.harness.on_answer(ans)
         self.view.window.post_redraw()

@@ -31,8 +31,7 @@ class Answer:
     query_ms: float
     threshold: float | None = None  # the manual override it was computed with
     timings: dict[str, float] = field(default_factory=dict)
-    overview: object | None = None  # views.Camera of the room for the main view (the answer in context) ...
-    close: object | None = None     # ... and of the best region for the inset; None without a region
+    overview: object | None = None  # views.Camera of the room for the inset (the answer in context); None without a region
 
 
 class SessionModel:
@@ -71,18 +70,17 @@ class SessionModel:
 
     def run_query(self, engine, text: str, threshold: float | None, enter_time: float,
                   sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Answer:
-        """The answer, with the overview and close-up cameras (render's inset layout) for the main view's and
-        the inset's `sizes` (width, height) when given."""
+        """The answer, with the room's overview camera for the inset when `sizes` ((width, height) of the main
+        view and of the inset) are given."""
         if engine is None:
             raise OvafError("no field loaded: open a field (File > Open field...) to run instructions")
         t0 = time.perf_counter()
         result = engine.run([text], threshold=threshold)[0]
         ans = Answer(result, enter_time, (time.perf_counter() - t0) * 1e3, threshold, dict(result.timing_ms))
         if sizes is not None and result.regions:
-            from ..render.views import overview_camera, region_camera
+            from ..render.views import overview_camera
 
-            ans.overview = overview_camera(self.store, *sizes[0])
-            ans.close = region_camera(self.store, result.regions[0].point_indices, *sizes[1])
+            ans.overview = overview_camera(self.store, *sizes[1])
         return ans
 
     def nearest_point(self, xyz: np.ndarray) -> tuple[int, float]:

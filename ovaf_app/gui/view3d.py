@@ -1,10 +1,13 @@
 """The 3D view's content: the cloud (a tensor point cloud updated in place), the grasp-target glyphs,
 the camera (look-at, animated flights) and depth picking (render_to_depth_image + unproject).
 
-An answer in highlight mode is shown in context, as `render` draws it (render/layout.py): the main view is the
-room's overview with the best region's box and the regions' labels (layout.region_label), and the inset view
-(a second SceneWidget at layout.inset_box of the main view) is the close-up (views.region_camera), with the
-same cloud, colours and glyphs. The inset's copy of the cloud is uploaded on the first answer only."""
+An answer in highlight mode is shown in context with render's pieces (render/layout.py), the two pictures'
+roles swapped: the main view flies to the close-up of the best region (views.region_camera) and labels the
+regions (layout.region_label); the inset view (a second SceneWidget at layout.inset_box of the main view) is
+the room's overview (views.overview_camera) with the best region's box (layout.region_corners), the same cloud,
+colours and glyphs. (With the overview in the main view, Enter to pixels would not stay within the GUI's
+latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset's copy of the cloud is uploaded on the
+first answer only."""
 from __future__ import annotations
 
 import threading
@@ -72,6 +75,17 @@ class CloudView:
         self.geom.point.colors = self.o3d.core.Tensor(srgb_to_linear(colours_u8))
         for scene in self._scenes():
             scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
+        self._redraw()
+
+    def _redraw(self) -> None:
+        """Redraw the views on the next frame. A recolour through the low-level scene alone reaches the screen
+        late or not at all while a camera stays put (force_redraw is not enough): each camera is set again, a
+        micrometre off, which its widget takes as a change."""
+        for widget in (self.widget3d, self.inset3d) if self._inset_cloud else (self.widget3d,):
+            m = np.asarray(widget.scene.camera.get_model_matrix(), np.float64)
+            eye, fwd, up = m[:3, 3], -m[:3, 2], m[:3, 1]
+            widget.look_at((eye + fwd).astype(np.float32), (eye + 1e-6 * up).astype(np.float32), up.astype(np.float32))
+            widget.force_redraw()
 
     def colours_linear(self) -> np.ndarray:
         """The colours the cloud is drawn with (N,3) float, linear."""
@@ -86,9 +100,9 @@ class CloudView:
         self._n_targets = len(meshes)
 
     # --- the answer in context ---------------------------------------------------------------------
-    def show_context(self, result: QueryResult, close: views.Camera) -> None:
-        """Box and labels of `result` in the main view, and the inset seen from `close` (a no-op when they
-        already show this result)."""
+    def show_context(self, result: QueryResult, overview: views.Camera) -> None:
+        """Labels of `result` in the main view, and the inset seen from `overview` with the best region's box
+        (a no-op when they already show this result)."""
         if self._context is result and self.inset3d.visible:
             return
         self.hide_context()
@@ -97,16 +111,16 @@ class CloudView:
             self._inset_cloud = True
         line = material("unlitLine")
         line.line_width = 2.0
-        self.scene.add_geometry(BOX, box_outline(region_corners(result.regions[0]), FRAME_RGB), line)
-        for rank, reg in enumerate(result.regions[:MAX_LABELS]):  # (Open3D 0.19 draws no labels in the inset)
+        self.inset3d.scene.add_geometry(BOX, box_outline(region_corners(result.regions[0]), FRAME_RGB), line)
+        for rank, reg in enumerate(result.regions[:MAX_LABELS]):  # (Open3D 0.19 draws none in a second view)
             label = self.widget3d.add_3d_label(np.asarray(reg.centroid, np.float32), region_label(result, rank))
             label.color = self.o3d.visualization.gui.Color(*(c / 255 for c in FRAME_RGB))
             self._labels.append(label)
         bbox = self.scene.bounding_box
-        vfov = float(np.degrees(2 * np.arctan(close.height / 2 / close.K[1, 1])))
-        self.inset3d.setup_camera(vfov, bbox, bbox.get_center())
-        centre = close.eye + close.forward * 1.0
-        self.inset3d.look_at(centre.astype(np.float32), close.eye.astype(np.float32), close.up.astype(np.float32))
+        cam = overview
+        self.inset3d.setup_camera(float(np.degrees(2 * np.arctan(cam.height / 2 / cam.K[1, 1]))), bbox, bbox.get_center())
+        centre = cam.eye + cam.forward * 1.0
+        self.inset3d.look_at(centre.astype(np.float32), cam.eye.astype(np.float32), cam.up.astype(np.float32))
         self.inset3d.visible = True
         self._context = result
         self.window.set_needs_layout()
@@ -115,8 +129,8 @@ class CloudView:
         for label in self._labels:
             self.widget3d.remove_3d_label(label)
         self._labels = []
-        if self._context is not None and self.scene.has_geometry(BOX):
-            self.scene.remove_geometry(BOX)
+        if self._context is not None and self.inset3d.scene.has_geometry(BOX):
+            self.inset3d.scene.remove_geometry(BOX)
         self._context = None
         if self.inset3d.visible:
             self.inset3d.visible = False

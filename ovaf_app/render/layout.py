@@ -4,8 +4,8 @@ Layout "inset" (render_image(layout="inset")): the main picture is the whole sce
 with the highlight over the scene's dimmed colours, a frame around the best region and a leader line to the
 close-up, which is the auto view of the answer (region_camera) scaled to INSET_SCALE of the picture in its lower
 right corner. Regions are labelled "#rank part: affordance (SceneFun3D label)" in both, at their projected
-centroids. The GUI shows the same layout live (gui/view3d.py): its 3D view is the overview with these labels and the
-answer's box (`region_corners`), and a second 3D view placed at `inset_box` is the close-up.
+centroids. The GUI shows an answer with the same pieces (gui/view3d.py), the roles swapped: its 3D view is the close-up with
+these labels, and a second 3D view placed at `inset_box` is the overview with the answer's box (`region_corners`).
 """
 from __future__ import annotations
 
