@@ -87,7 +87,7 @@ class Controller(Exports):
             if ans is not None and ans.overview is not None and s.color_mode == "highlight":
                 self.cloud_view.show_context(ans.result, ans.overview)  # the answer in context (view3d.py)
             else:
-                self.cloud_view.hide_context()
+                self.cloud_view.hide_context(keep_inset=ans is None and s.color_mode == "highlight")
         thr = None if ans is None else (self._threshold() if self._threshold() is not None else ans.result.threshold)
         self.view.show_histogram(ans.result.scores if ans else None, thr)
         self.view.window.post_redraw()
@@ -369,11 +369,13 @@ class Controller(Exports):
             self.closed = True
             self.worker.stop()
             self.worker.join(30.0)  # let queued writes (the rerun log) finish
+            self.cloud_view.closing()
             window = self.view.window
             threading.Thread(target=lambda: self.app.post_to_main_thread(window, window.close), daemon=True).start()
 
     def on_close(self) -> bool:
         self.closed = True
+        self.cloud_view.closing()
         self.worker.stop()
         self.cloud_view.clear()
         return True

@@ -6,8 +6,9 @@ roles swapped: the main view flies to the close-up of the best region (views.reg
 regions (layout.region_label); the inset view (a second SceneWidget at layout.inset_box of the main view) is
 the room's overview (views.overview_camera) with the best region's box (layout.region_corners), the same cloud,
 colours and glyphs. (With the overview in the main view, Enter to pixels would not stay within the GUI's
-latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset's copy of the cloud is uploaded on the
-first answer only."""
+latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset draws an evenly spaced subset of the
+cloud (INSET_MAX_POINTS, uploaded on the first answer) and follows the main view INSET_DELAY_S later, so its
+frame never holds up the answer's."""
 from __future__ import annotations
 
 import threading
@@ -24,6 +25,18 @@ from ..render.layout import FRAME_RGB, MAX_LABELS, region_corners, region_label
 
 CLOUD = "cloud"
 BOX = "answer_box"
+INSET_MAX_POINTS = 50_000  # the inset's overview draws an evenly spaced subset of at most this many points
+INSET_DELAY_S = 0.25       # the inset follows the main view this much later
+
+
+def _nudge(widget) -> None:
+    """Redraw a SceneWidget on the next frame. A recolour through the low-level scene alone reaches the screen
+    late or not at all while the camera stays put (force_redraw is not enough): the camera is set again, a
+    micrometre off, which the widget takes as a change."""
+    m = np.asarray(widget.scene.camera.get_model_matrix(), np.float64)
+    eye, fwd, up = m[:3, 3], -m[:3, 2], m[:3, 1]
+    widget.look_at((eye + fwd).astype(np.float32), (eye + 1e-6 * up).astype(np.float32), up.astype(np.float32))
+    widget.force_redraw()
 PICK_RADIUS_PX = 8  # Ctrl-click: take the drawn point nearest the cursor within this many pixels
 
 
@@ -36,7 +49,12 @@ class CloudView:
         self.geom = None       # the displayed tensor point cloud
         self._n_targets = 0
         self._fly_gen = 0
-        self._inset_cloud = False  # whether the inset holds (a copy of) the cloud
+        self._inset_cloud = False  # whether the inset holds its subset of the cloud (_inset_idx, _inset_geom)
+        self._inset_geom, self._inset_idx = None, None
+        self._inset_want = None    # (result or None, overview camera or None, visible) for `_refresh_inset`
+        self._inset_gen = 0        # the latest scheduled inset refresh
+        self._closing = False      # set by `closing()`: nothing more is posted to the window
+        self._inset_targets, self._meshes, self._point_size = 0, [], 3.0
         self._context = None       # the result the labels, box and inset camera show
         self._labels: list = []    # the main view's Label3Ds
 
@@ -48,93 +66,147 @@ class CloudView:
         """The scenes that show the cloud: the main view's, and the inset's once it has a copy."""
         return [self.scene] + ([self.inset3d.scene] if self._inset_cloud else [])
 
-    def show_cloud(self, geom, cam: views.Camera, point_size: float) -> None:
-        """Replace everything shown by `geom` (colours already set), seen from `cam`."""
+    def _reset(self) -> None:
+        """Nothing shown: the labels go, the inset is hidden and emptied now (pending refreshes dropped)."""
         self.hide_context()
+        self._inset_gen += 1
+        self._inset_want, self._meshes, self._inset_targets = None, [], 0
+        if self.inset3d.visible:
+            self.inset3d.visible = False
+            self.window.set_needs_layout()
         for scene in self._scenes():
             scene.clear_geometry()
-        self._n_targets, self._inset_cloud, self._point_size = 0, False, point_size
+        self._inset_cloud, self._n_targets = False, 0
+
+    def closing(self) -> None:
+        """The window is about to close: no inset refresh is posted to it from now on."""
+        self._closing = True
+        self._inset_gen += 1
+
+    def show_cloud(self, geom, cam: views.Camera, point_size: float) -> None:
+        """Replace everything shown by `geom` (colours already set), seen from `cam`."""
+        self._reset()
+        self._point_size = point_size
         self.geom = geom
         self.scene.add_geometry(CLOUD, geom, material(point_size=point_size))
         self.widget3d.setup_camera(50.0, self.scene.bounding_box, self.scene.bounding_box.get_center())
         self.look(cam)
 
     def clear(self) -> None:
-        self.hide_context()
-        for scene in self._scenes():
-            scene.clear_geometry()
-        self.geom = None  # free the cloud's tensors before Open3D's exit-time leak check
+        self._reset()
+        self.geom = self._inset_geom = None  # free the tensors before Open3D's exit-time leak check
 
     def set_point_size(self, size: float) -> None:
         self._point_size = size
-        for scene in self._scenes():
-            scene.modify_geometry_material(CLOUD, material(point_size=size))
+        self.scene.modify_geometry_material(CLOUD, material(point_size=size))
 
     def set_colours(self, colours_u8: np.ndarray) -> None:
-        """Per-point display colours (N,3) uint8, sRGB."""
+        """Per-point display colours (N,3) uint8, sRGB (the inset's follow in `_refresh_inset`)."""
         self.geom.point.colors = self.o3d.core.Tensor(srgb_to_linear(colours_u8))
-        for scene in self._scenes():
-            scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
+        self.scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
         self._redraw()
 
     def _redraw(self) -> None:
-        """Redraw the views on the next frame. A recolour through the low-level scene alone reaches the screen
-        late or not at all while a camera stays put (force_redraw is not enough): each camera is set again, a
-        micrometre off, which its widget takes as a change."""
-        for widget in (self.widget3d, self.inset3d) if self._inset_cloud else (self.widget3d,):
-            m = np.asarray(widget.scene.camera.get_model_matrix(), np.float64)
-            eye, fwd, up = m[:3, 3], -m[:3, 2], m[:3, 1]
-            widget.look_at((eye + fwd).astype(np.float32), (eye + 1e-6 * up).astype(np.float32), up.astype(np.float32))
-            widget.force_redraw()
+        """Redraw the main view on the next frame (the inset follows in `_refresh_inset`)."""
+        _nudge(self.widget3d)
+        if self._inset_cloud:
+            self._schedule_inset()
 
     def colours_linear(self) -> np.ndarray:
         """The colours the cloud is drawn with (N,3) float, linear."""
         return np.asarray(self.geom.point.colors.numpy())
 
     def show_targets(self, meshes: list) -> None:
-        for scene in self._scenes():
-            for i in range(self._n_targets):
-                scene.remove_geometry(f"target{i}")
-            for i, m in enumerate(meshes):
-                scene.add_geometry(f"target{i}", m, material())
-        self._n_targets = len(meshes)
+        for i in range(self._n_targets):
+            self.scene.remove_geometry(f"target{i}")
+        for i, m in enumerate(meshes):
+            self.scene.add_geometry(f"target{i}", m, material())
+        self._n_targets, self._meshes = len(meshes), meshes  # the inset's follow in `_refresh_inset`
 
     # --- the answer in context ---------------------------------------------------------------------
     def show_context(self, result: QueryResult, overview: views.Camera) -> None:
-        """Labels of `result` in the main view, and the inset seen from `overview` with the best region's box
-        (a no-op when they already show this result)."""
-        if self._context is result and self.inset3d.visible:
+        """Labels of `result` in the main view now, and, INSET_DELAY_S later, the inset seen from `overview`
+        with the best region's box (a no-op when they already show this result)."""
+        if self._context is result:
             return
-        self.hide_context()
-        if not self._inset_cloud:  # first answer: the inset gets its copy of the cloud (colours as shown)
-            self.inset3d.scene.add_geometry(CLOUD, self.geom, material(point_size=self._point_size))
-            self._inset_cloud = True
-        line = material("unlitLine")
-        line.line_width = 2.0
-        self.inset3d.scene.add_geometry(BOX, box_outline(region_corners(result.regions[0]), FRAME_RGB), line)
+        self.hide_context(keep_inset=True)
         for rank, reg in enumerate(result.regions[:MAX_LABELS]):  # (Open3D 0.19 draws none in a second view)
             label = self.widget3d.add_3d_label(np.asarray(reg.centroid, np.float32), region_label(result, rank))
             label.color = self.o3d.visualization.gui.Color(*(c / 255 for c in FRAME_RGB))
             self._labels.append(label)
-        bbox = self.scene.bounding_box
-        cam = overview
-        self.inset3d.setup_camera(float(np.degrees(2 * np.arctan(cam.height / 2 / cam.K[1, 1]))), bbox, bbox.get_center())
-        centre = cam.eye + cam.forward * 1.0
-        self.inset3d.look_at(centre.astype(np.float32), cam.eye.astype(np.float32), cam.up.astype(np.float32))
-        self.inset3d.visible = True
         self._context = result
-        self.window.set_needs_layout()
+        self._inset_want = (result, overview, True)
+        self._schedule_inset()
 
-    def hide_context(self) -> None:
+    def hide_context(self, keep_inset: bool = False) -> None:
+        """Remove the labels and the box; hide the inset unless `keep_inset` (between two answers it stays up:
+        hiding and showing a SceneWidget again made the next answers' frames slow, by seconds at 200k points)."""
         for label in self._labels:
             self.widget3d.remove_3d_label(label)
         self._labels = []
-        if self._context is not None and self.inset3d.scene.has_geometry(BOX):
-            self.inset3d.scene.remove_geometry(BOX)
         self._context = None
-        if self.inset3d.visible:
-            self.inset3d.visible = False
+        if self._inset_want is not None:
+            self._inset_want = (None, None, keep_inset and self._inset_want[2])
+            self._schedule_inset()
+
+    def _schedule_inset(self) -> None:
+        """Bring the inset up to date INSET_DELAY_S from now (the latest request wins): the main view's answer
+        reaches the screen first, and the inset's frame never delays it."""
+        if self._closing:
+            return
+        self._inset_gen += 1
+        gen = self._inset_gen
+
+        def later() -> None:
+            time.sleep(INSET_DELAY_S)
+            if gen == self._inset_gen:  # nothing is posted once a newer request or `clear` (window closing) came
+                self.app.post_to_main_thread(self.window, lambda: self._refresh_inset() if gen == self._inset_gen else None)
+        threading.Thread(target=later, daemon=True).start()
+
+    def _refresh_inset(self) -> None:
+        """The inset as `_inset_want` (result or None, overview camera or None, visible) and the main view's
+        colours and glyphs say."""
+        if self._inset_want is None or self.geom is None:
+            return
+        result, cam, visible = self._inset_want
+        inset = self.inset3d
+        if not visible:
+            if inset.visible:
+                inset.visible = False
+                self.window.set_needs_layout()
+            return
+        if not self._inset_cloud:  # first answer: the inset gets its subset of the cloud
+            n = len(self.geom.point.positions)
+            self._inset_idx = np.arange(0, n, max(1, -(-n // INSET_MAX_POINTS)))
+            self._inset_geom = self.o3d.t.geometry.PointCloud(
+                self.o3d.core.Tensor(self.geom.point.positions.numpy()[self._inset_idx]))
+            self._inset_geom.point.colors = self.o3d.core.Tensor(self.colours_linear()[self._inset_idx])
+            inset.scene.add_geometry(CLOUD, self._inset_geom, material(point_size=self._point_size))
+            self._inset_cloud = True
+        else:
+            self._inset_geom.point.colors = self.o3d.core.Tensor(np.ascontiguousarray(self.colours_linear()[self._inset_idx]))
+            inset.scene.scene.update_geometry(CLOUD, self._inset_geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
+            inset.scene.modify_geometry_material(CLOUD, material(point_size=self._point_size))
+        for i in range(self._inset_targets):
+            inset.scene.remove_geometry(f"target{i}")
+        for i, m in enumerate(self._meshes):
+            inset.scene.add_geometry(f"target{i}", m, material())
+        self._inset_targets = len(self._meshes)
+        if inset.scene.has_geometry(BOX):
+            inset.scene.remove_geometry(BOX)
+        if result is not None and result.regions:
+            line = material("unlitLine")
+            line.line_width = 2.0
+            inset.scene.add_geometry(BOX, box_outline(region_corners(result.regions[0]), FRAME_RGB), line)
+        if cam is not None:
+            bbox = self.scene.bounding_box
+            inset.setup_camera(float(np.degrees(2 * np.arctan(cam.height / 2 / cam.K[1, 1]))), bbox, bbox.get_center())
+            centre = cam.eye + cam.forward * 1.0
+            inset.look_at(centre.astype(np.float32), cam.eye.astype(np.float32), cam.up.astype(np.float32))
+        if not inset.visible:
+            inset.visible = True
             self.window.set_needs_layout()
+        _nudge(inset)
 
     def labels_shown(self) -> list[str]:
         """The texts of the region labels on screen (in the main view)."""
