@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import OvafError
+from ..gui.settings import COLOR_MODES, TARGET_STYLES
 
 HEADLESS_HINT = ("run headless with `ovaf render SCENE --field FIELD --text \"...\" --out OUT.png`, "
                  "or start a virtual display: `xvfb-run -a ovaf gui ...`")
@@ -23,10 +24,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", metavar="FILE.json", help="write what the window showed (counts, timings) as JSON")
     p.add_argument("--quit", action="store_true", help="exit when the automated steps are done")
     p.add_argument("--threshold", type=float, help="start in manual threshold mode at this value")
-    p.add_argument("--color", choices=("highlight", "heatmap", "rgb"), default="highlight", help="point colours")
-    p.add_argument("--targets", choices=("arrows", "frames", "none"), default="arrows", help="grasp-target glyphs")
+    p.add_argument("--color", choices=COLOR_MODES, default="highlight", help="point colours")
+    p.add_argument("--targets", choices=TARGET_STYLES, default="arrows", help="grasp-target glyphs")
+    p.add_argument("--inset", action="store_true",
+                   help="highlight mode: also show the room's overview with the answer marked in an inset (its "
+                        "second view delays each answer's first frame on software renderers)")
     p.add_argument("--size", default="1280x800", metavar="WxH", help="window size")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets of each answer to a Rerun file")
+    p.add_argument("--rerun-connect", metavar="ADDR", help="also stream each answer to a running Rerun viewer "
+                   "(PORT, HOST:PORT or rerun+http://HOST:PORT/proxy)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--timeout", type=float, default=600.0, help=argparse.SUPPRESS)
     p.add_argument("--repeat", type=int, default=0, help=argparse.SUPPRESS)  # bench: extra timed instructions
@@ -57,6 +63,10 @@ def validate(args: argparse.Namespace) -> None:
         raise OvafError(f"--threshold must be a finite number, got {args.threshold}")
     if args.timeout is not None and not args.timeout > 0:
         raise OvafError(f"--timeout must be > 0 seconds, got {args.timeout}")
+    if args.rerun_connect:
+        from ..rerun_tree import connect_url
+
+        connect_url(args.rerun_connect)  # a malformed address is refused before the window opens
     if args.query is not None and args.scene is not None and not args.field:
         raise OvafError("--query needs --field (the trained field that answers it)")
     outs = [Path(p) for p in (args.screenshot, args.report, args.rerun) if p]
@@ -102,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                             export_dir=Path(args.export) if args.export else None,
                             report=Path(args.report) if args.report else None, quit=args.quit,
                             repeat=max(0, args.repeat), force=args.force, timeout_s=args.timeout) if automated else None
-    settings = Settings(color_mode=args.color, target_style=args.targets,
+    settings = Settings(color_mode=args.color, target_style=args.targets, inset=args.inset,
                         threshold_mode="manual" if args.threshold is not None else "auto",
                         manual_threshold=args.threshold if args.threshold is not None else 0.5)
     from ..render.offscreen import ensure_runtime_dir, quiet_native
@@ -117,4 +127,4 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, signal.SIG_DFL)
     with quiet_native():  # the renderer's banner and notes; the app's own errors still reach stderr
-        return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample)
+        return run_gui(args.scene, args.field, settings, automation, args.rerun, size, sample, args.rerun_connect)

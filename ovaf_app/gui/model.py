@@ -31,6 +31,7 @@ class Answer:
     query_ms: float
     threshold: float | None = None  # the manual override it was computed with
     timings: dict[str, float] = field(default_factory=dict)
+    overview: object | None = None  # views.Camera of the room for the inset (the answer in context); None without a region
 
 
 class SessionModel:
@@ -67,12 +68,20 @@ class SessionModel:
         engine.warm_up()  # first-call costs (models, kernels, allocations) paid here, not on the user's first Enter
         return engine
 
-    def run_query(self, engine, text: str, threshold: float | None, enter_time: float) -> Answer:
+    def run_query(self, engine, text: str, threshold: float | None, enter_time: float,
+                  sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Answer:
+        """The answer, with the room's overview camera for the inset when `sizes` ((width, height) of the main
+        view and of the inset) are given."""
         if engine is None:
             raise OvafError("no field loaded: open a field (File > Open field...) to run instructions")
         t0 = time.perf_counter()
         result = engine.run([text], threshold=threshold)[0]
-        return Answer(result, enter_time, (time.perf_counter() - t0) * 1e3, threshold, dict(result.timing_ms))
+        ans = Answer(result, enter_time, (time.perf_counter() - t0) * 1e3, threshold, dict(result.timing_ms))
+        if sizes is not None and result.regions:
+            from ..render.views import overview_camera
+
+            ans.overview = overview_camera(self.store, *sizes[1])
+        return ans
 
     def nearest_point(self, xyz: np.ndarray) -> tuple[int, float]:
         """Index of the cloud point nearest a picked world position, and its distance."""
@@ -92,9 +101,10 @@ class SessionModel:
             return None
 
     @staticmethod
-    def write_rerun(path: Path, store: SceneStore, results: list[QueryResult]) -> Path:
+    def write_rerun(path: Path | None, store: SceneStore, results: list[QueryResult],
+                    connect: str | None = None) -> Path | None:
         from ..query.rerun_log import log_results
-        return log_results(path, store, results, force=True)
+        return log_results(path, store, results, force=True, connect=connect)
 
     def describe(self, engine, index: int, k: int = 5) -> list[tuple[str, float]]:
         if engine is None:

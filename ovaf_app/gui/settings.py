@@ -7,12 +7,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-COLOR_MODES = ("highlight", "heatmap", "rgb")
-COLOR_LABELS = {"highlight": "Highlight", "heatmap": "Similarity heatmap", "rgb": "RGB"}
+from ..render import colors, geometry
+
+# The renderer's registries (one definition each); their help texts are the widgets' labels.
+COLOR_MODES = colors.COLOR_MODES.names()
+COLOR_LABELS = {m: colors.COLOR_MODES.help(m) for m in COLOR_MODES}
 THRESHOLD_MODES = ("auto", "manual")
 THRESHOLD_LABELS = {"auto": "Automatic (histogram)", "manual": "Manual"}
-TARGET_STYLES = ("arrows", "frames", "none")
-TARGET_LABELS = {"arrows": "Arrows", "frames": "Frames", "none": "Hidden"}
+TARGET_STYLES = geometry.TARGET_STYLES.names()
+TARGET_LABELS = {s: geometry.TARGET_STYLES.help(s) for s in TARGET_STYLES}
 
 
 @dataclass
@@ -22,7 +25,9 @@ class Settings:
     manual_threshold: float = 0.5
     target_style: str = "arrows"
     point_size: int = 3
-    follow_answer: bool = True   # a new answer flies the camera to its best region
+    follow_answer: bool = True   # a new answer flies the camera to its close-up
+    inset: bool = False          # highlight mode: the room's overview with the answer marked in an inset (`gui
+    #                              --inset`); off by default: its second view delays the answer's first frame
 
     def threshold_override(self) -> float | None:
         """The threshold to apply over the query's own (None = the query's automatic one)."""
