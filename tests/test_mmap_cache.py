@@ -90,3 +90,33 @@ def test_mapped_cache_equals_loaded_and_bad_files_are_refused(scene_field, tmp_p
     bad.write_bytes(b"\xff" * 64)
     with pytest.raises(InputError):
         FeatureCache.load(bad, mmap=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
+def test_all_finite_is_exact_for_every_dtype(dtype):
+    from ovaf_app.field.features import all_finite
+
+    x = (torch.rand(2000, 32) * 100 - 50).to(dtype)
+    assert all_finite(x) and all_finite(x[:0])
+    big = torch.full((4096, 64), torch.finfo(dtype).max, dtype=dtype)  # the largest finite values do not overflow
+    assert all_finite(big)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        y = x.clone()
+        y[1234, 7] = bad
+        assert not all_finite(y), (dtype, bad)
+    y = x.clone()
+    y[0, 0], y[1, 1] = float("inf"), -float("inf")  # their sum is NaN: still refused
+    assert not all_finite(y)
+
+
+def test_mapped_cache_with_a_nan_is_refused_before_its_prepared_file_is_built(scene_field, tmp_path):
+    store, field = scene_field
+    cache = FeatureCache.load(features_path_for(field))
+    head = sorted(cache.heads)[0]
+    cache.heads[head].coef[17, 3] = float("nan")
+    bad = tmp_path / "nan.ovaf"
+    save_header_only_field(bad, cache.meta)
+    cache.save(features_path_for(bad))
+    with pytest.raises(InputError, match="non-finite"):
+        QueryEngine(store, bad, mmap=True)
+    assert not prepared.prepared_path_for(features_path_for(bad)).exists()

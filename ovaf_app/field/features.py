@@ -114,9 +114,11 @@ class FeatureCache:
         return FeatureCache._read(path, tensors=False).meta
 
     @staticmethod
-    def load(path: str | Path, mmap: bool = False) -> "FeatureCache":
+    def load(path: str | Path, mmap: bool = False, check_values: bool = True) -> "FeatureCache":
         """The cache with its tensors read into memory, or with `mmap` mapped from the file (the file must not
-        be replaced while the cache is in use; replacing it by rename, as every ovaf write does, is safe)."""
+        be replaced while the cache is in use; replacing it by rename, as every ovaf write does, is safe).
+        Shapes are always checked; values (finite only) unless `check_values` is False, for a mapped cache whose
+        values the caller checks only if it reads them (`check_finite`)."""
         if mmap:
             if Path(path).exists():
                 check_input_file(Path(path), "feature cache")  # a FIFO or device is refused, never opened
@@ -127,7 +129,7 @@ class FeatureCache:
                     raise InputError(path, f"not a valid feature cache (head {h!r} lacks basis or coef)")
                 heads[h] = HeadFeatures(torch.from_numpy(np.array(arrays[f"{h}.basis"], np.float32)),
                                         torch.from_numpy(arrays[f"{h}.coef"]))
-            _check_heads(Path(path), heads)
+            _check_heads(Path(path), heads, check_values)
             return FeatureCache(heads, json.loads(meta.get("ovaf_meta", "{}")))
         return FeatureCache._read(path, tensors=True)
 
@@ -155,8 +157,13 @@ class FeatureCache:
         return FeatureCache(heads, meta)
 
 
-def _check_heads(p: Path, heads: dict[str, HeadFeatures]) -> None:
-    """Shapes that fit together and finite values only (NaN scores would select nothing, silently)."""
+def check_finite(p: Path, cache: "FeatureCache") -> None:
+    """InputError naming `p` when any basis or coefficient of `cache` is NaN or infinite."""
+    _check_heads(p, cache.heads)
+
+
+def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True) -> None:
+    """Shapes that fit together and (`values`) finite values only (NaN scores would select nothing, silently)."""
     if not heads:
         raise InputError(p, "feature cache holds no heads")
     rows = {hf.coef.shape[0] if hf.coef.ndim == 2 else -1 for hf in heads.values()}
@@ -166,12 +173,21 @@ def _check_heads(p: Path, heads: dict[str, HeadFeatures]) -> None:
                                 f"{tuple(hf.coef.shape)} do not fit together")
         if len(rows) != 1:
             raise InputError(p, "feature cache heads have different numbers of points")
-        if not bool(torch.isfinite(hf.basis).all()):
+        if values and not all_finite(hf.basis):
             raise InputError(p, f"feature cache head {h!r}: basis has non-finite values (NaN or inf)")
-        for lo in range(0, hf.coef.shape[0], 1 << 20):  # in blocks: no (N, k) temporary
-            if not bool(torch.isfinite(hf.coef[lo:lo + (1 << 20)]).all()):
-                raise InputError(p, f"feature cache head {h!r}: coefficients have non-finite values (NaN or inf); "
-                                    "retrain the field")
+        if values and not all_finite(hf.coef):
+            raise InputError(p, f"feature cache head {h!r}: coefficients have non-finite values (NaN or inf); "
+                                "retrain the field")
+
+
+def all_finite(x: torch.Tensor) -> bool:
+    """Whether every value is finite, in one read of `x` and no temporary of its size: the sum in a wider type
+    (float32 for float16, float64 otherwise) is finite exactly when every term is, as no sum of fewer than 5e33
+    finite float16 terms overflows float32 (65504 * 5e33 < 3.4e38), nor of 5e269 float32 terms float64."""
+    if x.numel() == 0:
+        return True
+    wide = torch.float32 if x.dtype == torch.float16 else torch.float64
+    return bool(torch.isfinite(torch.sum(x, dtype=wide)))
 
 
 _DTYPES = {"F16": np.float16, "F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64,

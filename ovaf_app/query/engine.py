@@ -32,7 +32,7 @@ import torch
 
 from ..errors import InputError, OvafError
 from .. import native
-from ..field.features import FeatureCache, HeadFeatures, features_path_for
+from ..field.features import FeatureCache, HeadFeatures, check_finite, features_path_for
 from ..field.io import check_compatible, read_field_meta
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..perception.knowledge import Knowledge
@@ -121,7 +121,9 @@ class QueryEngine:
         fpath = features_path_for(field_path)
         if mmap is None:
             mmap = fpath.is_file() and fpath.stat().st_size >= prepared.MMAP_MIN_BYTES
-        cache = FeatureCache.load(fpath, mmap=bool(mmap))
+        # A mapped cache's values are checked only if they are read: not when its prepared file is current
+        # (that file was built from them after checking them, and is checked as it is mapped).
+        cache = FeatureCache.load(fpath, mmap=bool(mmap), check_values=not mmap)
         self._init(store, cache, fpath, config, prepared_from=fpath if mmap else None)
 
     @classmethod
@@ -195,6 +197,7 @@ class QueryEngine:
         key = prepared.prepared_key(fpath, self.smoothing, self.observed > 0)
         got = prepared.open_prepared(path, key)
         if got is None:
+            check_finite(fpath, cache)
             try:
                 seg = ensure_segments(store) if self.smoothing > 0 else None
                 prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key)
