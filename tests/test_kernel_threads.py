@@ -101,7 +101,7 @@ def test_info_nce(symmetric):
 def test_half_matvec_and_histogram(k, m):
     kern = native.kernels()
     g = torch.Generator().manual_seed(k + m)
-    coef = torch.nn.functional.normalize(torch.randn(70_001, k, generator=g), dim=1).half()  # ragged split
+    coef = torch.nn.functional.normalize(torch.randn(600_001, k, generator=g), dim=1).half()  # ragged, 3 chunks
     q = torch.randn(m, k, generator=g)
 
     def run():

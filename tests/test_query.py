@@ -123,8 +123,11 @@ def test_histogram_kernel_equals_numpy_bincount():
     holes = base.copy()
     holes[::97] = np.nan
     holes[5], holes[6] = np.inf, -np.inf
+    chunks = rng.normal(0.3, 0.1, 3 * (1 << 18) + 5).astype(np.float32)  # several of the kernel's chunks
+    chunks[(1 << 18) - 1: (1 << 18) + 1] = np.nan, np.inf          # non-finite values at a chunk boundary
+    chunks[-1] = 2.0                                              # the maximum in the last, ragged chunk
     cases = [base, holes, np.full(50, 0.25, np.float32), np.full(9, np.nan, np.float32), np.zeros(0, np.float32),
-             np.array([0.1, 0.1, 0.9, 0.9], np.float32), rng.random(777).astype(np.float32) * 1e-7]
+             np.array([0.1, 0.1, 0.9, 0.9], np.float32), rng.random(777).astype(np.float32) * 1e-7, chunks]
     for s in cases:
         for bins in (128, 7):
             c_fast, e_fast = histogram(s, bins)

@@ -49,13 +49,14 @@ from .threshold import select
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
 KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM beyond (DECISIONS.md)
+PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
 @contextlib.contextmanager
 def _single_thread(enabled: bool) -> Iterator[None]:
-    """Score a few queries on one thread: a second OpenMP thread gains little on an idle machine and costs many
-    times more as soon as another process competes for a core (docs/DECISIONS.md, query threads); the latency
-    goals hold with one."""
+    """Score a few queries of a small cache on one thread: a second OpenMP thread gains little on an idle machine
+    and costs many times more as soon as another process competes for a core (docs/DECISIONS.md, query threads);
+    the latency goals hold with one. Caches of PARALLEL_MIN_BYTES and more use every thread."""
     if not enabled or torch.get_num_threads() == 1:
         yield
         return
@@ -184,6 +185,7 @@ class QueryEngine:
         kern = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) else None
         fast = kern is not None and all(kern.half_matvec_vectorised(hf.coef.shape[1]) for hf in cache.heads.values())
         self._kernels = kern if fast else None
+        self._coef_bytes = sum(hf.coef.numel() * hf.coef.element_size() for hf in cache.heads.values())
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
@@ -241,7 +243,7 @@ class QueryEngine:
 
     def scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
         """Combined (N, m) scores, per-head (N, m) cosines and timings (ms) for validated texts."""
-        with _single_thread(len(texts) <= 8):
+        with _single_thread(len(texts) <= 8 and self._coef_bytes < PARALLEL_MIN_BYTES):
             return self._scores(texts)
 
     def _scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:

@@ -197,21 +197,16 @@ at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
 
 // Histogram of the finite scores over [min, max] of the finite scores, `bins` equal bins, with the index
 // arithmetic of query/threshold.py's numpy reference (float32 (s - lo) * float32(bins / (hi - lo)), truncated,
-// the maximum in the last bin), so both give the same counts. Two passes over the scores and no temporaries:
-// numpy's version makes four (N,) arrays (~13 ms for 2M points against ~3 ms here).
-// -> {counts (bins,) int64, lo_hi (2,) float64}; no finite score: zero counts and lo > hi.
-std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins) {
-  TORCH_CHECK(scores.device().is_cpu() && scores.scalar_type() == at::kFloat && scores.dim() == 1 &&
-                  scores.is_contiguous(), "score_histogram: scores must be a contiguous CPU float32 vector");
-  TORCH_CHECK(bins > 0, "score_histogram: bins must be positive");
-  const float* s = scores.data_ptr<float>();
-  const int64_t n = scores.numel();
-  // v - v is 0 for finite v and NaN for NaN / inf: a finiteness test that vectorises.
+// the maximum in the last bin), so both give the same counts. Two passes over the scores and no (N,) temporaries.
+namespace {
+
+// Finite minimum and maximum of s[a, b) (v - v is 0 for finite v and NaN for NaN / inf: a test that vectorises).
+void range_min_max(const float* s, int64_t a, int64_t b, float& lo_out, float& hi_out) {
   float lo = std::numeric_limits<float>::infinity(), hi = -lo;
-  int64_t i0 = 0;
+  int64_t i0 = a;
 #if defined(__AVX512F__)
   __m512 vlo = _mm512_set1_ps(lo), vhi = _mm512_set1_ps(hi);
-  for (; i0 + 16 <= n; i0 += 16) {
+  for (; i0 + 16 <= b; i0 += 16) {
     const __m512 v = _mm512_loadu_ps(s + i0);
     const __mmask16 ok = _mm512_cmp_ps_mask(_mm512_sub_ps(v, v), _mm512_setzero_ps(), _CMP_EQ_OQ);
     vlo = _mm512_mask_min_ps(vlo, ok, vlo, v);
@@ -220,40 +215,37 @@ std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins) {
   lo = _mm512_reduce_min_ps(vlo);
   hi = _mm512_reduce_max_ps(vhi);
 #endif
-  for (int64_t i = i0; i < n; ++i) {
+  for (int64_t i = i0; i < b; ++i) {
     const float v = s[i];
     const bool ok = (v - v) == 0.0f;
     lo = ok && v < lo ? v : lo;
     hi = ok && v > hi ? v : hi;
   }
-  at::Tensor counts = at::zeros({bins}, at::kLong);
-  at::Tensor range = at::empty({2}, at::kDouble);
-  range.data_ptr<double>()[0] = lo;
-  range.data_ptr<double>()[1] = hi;
-  if (!(lo <= hi)) return {counts, range};
-  const double top = hi <= lo ? static_cast<double>(lo) + 1e-6 : static_cast<double>(hi);
-  const float scale = static_cast<float>(static_cast<double>(bins) / (top - static_cast<double>(lo)));
-  // Four interleaved sub-histograms: scores cluster, so consecutive points often hit the same bin, and one
-  // counter array would serialise on that store-to-load dependency. Bin `bins` collects non-finite scores.
+  lo_out = lo;
+  hi_out = hi;
+}
+
+// Counts of s[a, b) into h (4 interleaved sub-histograms of `bins` + 1 entries: scores cluster, so consecutive
+// points often hit the same bin, and one counter array would serialise on that store-to-load dependency; entry
+// `bins` collects non-finite scores).
+void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, int64_t bins, int64_t* h) {
   const int64_t last = bins - 1, stride = bins + 1;
-  std::vector<int64_t> sub(4 * stride, 0);
-  int64_t* h = sub.data();
   auto bin = [&](float v) -> int64_t {
     if (!((v - v) == 0.0f)) return bins;
-    const int64_t b = static_cast<int64_t>(static_cast<int32_t>((v - lo) * scale));
-    return b < last ? b : last;
+    const int64_t k = static_cast<int64_t>(static_cast<int32_t>((v - lo) * scale));
+    return k < last ? k : last;
   };
-  int64_t i = 0;
+  int64_t i = a;
 #if defined(__AVX512F__)
   const __m512 vlo0 = _mm512_set1_ps(lo), vscale = _mm512_set1_ps(scale);
   const __m512i vlast = _mm512_set1_epi32(static_cast<int32_t>(last)), vbad = _mm512_set1_epi32(static_cast<int32_t>(bins));
   alignas(64) int32_t idx[16];
-  for (; i + 16 <= n; i += 16) {  // 16 bin indices at once, then the (scalar) increments
+  for (; i + 16 <= b; i += 16) {  // 16 bin indices at once, then the (scalar) increments
     const __m512 v = _mm512_loadu_ps(s + i);
     const __mmask16 ok = _mm512_cmp_ps_mask(_mm512_sub_ps(v, v), _mm512_setzero_ps(), _CMP_EQ_OQ);
-    __m512i b = _mm512_cvttps_epi32(_mm512_mul_ps(_mm512_sub_ps(v, vlo0), vscale));
-    b = _mm512_mask_blend_epi32(ok, vbad, _mm512_min_epi32(b, vlast));
-    _mm512_store_si512(reinterpret_cast<__m512i*>(idx), b);
+    __m512i k = _mm512_cvttps_epi32(_mm512_mul_ps(_mm512_sub_ps(v, vlo0), vscale));
+    k = _mm512_mask_blend_epi32(ok, vbad, _mm512_min_epi32(k, vlast));
+    _mm512_store_si512(reinterpret_cast<__m512i*>(idx), k);
     for (int r = 0; r < 16; r += 4) {
       ++h[idx[r]];
       ++h[stride + idx[r + 1]];
@@ -262,14 +254,56 @@ std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins) {
     }
   }
 #endif
-  for (; i + 4 <= n; i += 4) {
+  for (; i + 4 <= b; i += 4) {
     ++h[bin(s[i])];
     ++h[stride + bin(s[i + 1])];
     ++h[2 * stride + bin(s[i + 2])];
     ++h[3 * stride + bin(s[i + 3])];
   }
-  for (; i < n; ++i) ++h[bin(s[i])];
-  int64_t* c = counts.data_ptr<int64_t>();
-  for (int64_t j = 0; j < bins; ++j) c[j] = h[j] + h[stride + j] + h[2 * stride + j] + h[3 * stride + j];
+  for (; i < b; ++i) ++h[bin(s[i])];
+}
+
+constexpr int64_t kHistChunk = 1 << 18;  // fixed chunks (not per thread): the same work split at any thread count
+
+}  // namespace
+
+// -> {counts (bins,) int64, lo_hi (2,) float64}; no finite score: zero counts and lo > hi. Chunks of kHistChunk
+// scores run on torch's threads; minima, maxima and integer counts merge exactly, so the result does not depend
+// on the thread count.
+std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins) {
+  TORCH_CHECK(scores.device().is_cpu() && scores.scalar_type() == at::kFloat && scores.dim() == 1 &&
+                  scores.is_contiguous(), "score_histogram: scores must be a contiguous CPU float32 vector");
+  TORCH_CHECK(bins > 0, "score_histogram: bins must be positive");
+  const float* s = scores.data_ptr<float>();
+  const int64_t n = scores.numel();
+  const int64_t chunks = std::max<int64_t>(1, (n + kHistChunk - 1) / kHistChunk);
+  std::vector<float> los(chunks), his(chunks);
+  at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c)
+      range_min_max(s, c * kHistChunk, std::min(n, (c + 1) * kHistChunk), los[c], his[c]);
+  });
+  float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+  for (int64_t c = 0; c < chunks; ++c) {
+    lo = std::min(lo, los[c]);
+    hi = std::max(hi, his[c]);
+  }
+  at::Tensor counts = at::zeros({bins}, at::kLong);
+  at::Tensor range = at::empty({2}, at::kDouble);
+  range.data_ptr<double>()[0] = lo;
+  range.data_ptr<double>()[1] = hi;
+  if (!(lo <= hi)) return {counts, range};
+  const double top = hi <= lo ? static_cast<double>(lo) + 1e-6 : static_cast<double>(hi);
+  const float scale = static_cast<float>(static_cast<double>(bins) / (top - static_cast<double>(lo)));
+  const int64_t stride = bins + 1;
+  std::vector<int64_t> sub(chunks * 4 * stride, 0);
+  at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c)
+      range_counts(s, c * kHistChunk, std::min(n, (c + 1) * kHistChunk), lo, scale, bins, sub.data() + c * 4 * stride);
+  });
+  int64_t* out = counts.data_ptr<int64_t>();
+  for (int64_t c = 0; c < chunks; ++c) {
+    const int64_t* h = sub.data() + c * 4 * stride;
+    for (int64_t j = 0; j < bins; ++j) out[j] += h[j] + h[stride + j] + h[2 * stride + j] + h[3 * stride + j];
+  }
   return {counts, range};
 }
