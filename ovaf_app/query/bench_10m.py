@@ -186,8 +186,5 @@ def run(quick: bool = False) -> dict:
 
 
 if __name__ == "__main__":
-    if sys.argv[1] == "open":
-        import torch
-
-        torch.set_num_threads(1)
+    if sys.argv[1] == "open":  # torch's default threads, as `ovaf query` runs
         print("OVAF_10M " + json.dumps(_open_and_query(sys.argv[2], sys.argv[3], int(sys.argv[4]))))
