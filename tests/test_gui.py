@@ -136,7 +136,7 @@ def _assert_overview_inset(rep: dict, img: np.ndarray, selected_xyz: np.ndarray)
 def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained_field, tmp_path):
     exports = tmp_path / "exports"
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
-                        "--export", str(exports), "--targets", "none", "--inset")  # no arrow hiding the highlight
+                        "--export", str(exports), "--targets", "none")  # no arrow hiding highlighted points
     _assert_scene_shown(rep, img, oracle_scene, min_cover=0.001)  # a sparse cloud, seen from close by
     # The window coloured exactly the selected points.
     assert rep["query"] == FRIDGE and rep["highlighted"] == rep["selected"] > 0 and rep["regions"]

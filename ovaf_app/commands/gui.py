@@ -26,9 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", type=float, help="start in manual threshold mode at this value")
     p.add_argument("--color", choices=COLOR_MODES, default="highlight", help="point colours")
     p.add_argument("--targets", choices=TARGET_STYLES, default="arrows", help="grasp-target glyphs")
-    p.add_argument("--inset", action="store_true",
-                   help="highlight mode: also show the room's overview with the answer marked in an inset (its "
-                        "second view delays each answer's first frame on software renderers)")
+    p.add_argument("--no-inset", dest="inset", action="store_false",
+                   help="highlight mode: no inset with the room's overview and the answer marked (shown by default)")
     p.add_argument("--size", default="1280x800", metavar="WxH", help="window size")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets of each answer to a Rerun file")
     p.add_argument("--rerun-connect", metavar="ADDR", help="also stream each answer to a running Rerun viewer "

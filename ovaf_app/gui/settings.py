@@ -26,8 +26,8 @@ class Settings:
     target_style: str = "arrows"
     point_size: int = 3
     follow_answer: bool = True   # a new answer flies the camera to its close-up
-    inset: bool = False          # highlight mode: the room's overview with the answer marked in an inset (`gui
-    #                              --inset`); off by default: its second view delays the answer's first frame
+    inset: bool = True           # highlight mode: the room's overview with the answer marked in an inset
+    #                              (`gui --no-inset` turns it off)
 
     def threshold_override(self) -> float | None:
         """The threshold to apply over the query's own (None = the query's automatic one)."""

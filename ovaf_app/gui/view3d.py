@@ -7,8 +7,9 @@ regions (layout.region_label); the inset view (a second SceneWidget at layout.in
 the room's overview (views.overview_camera) with the best region's box (layout.region_corners), the same cloud,
 colours and glyphs. (With the overview in the main view, Enter to pixels would not stay within the GUI's
 latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset draws an evenly spaced subset of the
-cloud (INSET_MAX_POINTS, uploaded on the first answer) and follows the main view INSET_DELAY_S later, so its
-frame never holds up the answer's."""
+cloud (INSET_MAX_POINTS, uploaded on the first answer); its refresh is posted to the main thread right after
+the main view's update, so both reach the screen in the answer's frame (a delayed refresh held that frame back:
+docs/DECISIONS.md, #21)."""
 from __future__ import annotations
 
 import threading
@@ -26,7 +27,7 @@ from ..render.layout import FRAME_RGB, MAX_LABELS, region_corners, region_label
 CLOUD = "cloud"
 BOX = "answer_box"
 INSET_MAX_POINTS = 50_000  # the inset's overview draws an evenly spaced subset of at most this many points
-INSET_DELAY_S = 0.25       # the inset follows the main view this much later
+INSET_DELAY_S = 0.0        # the inset's refresh is posted at once: a later one held the answer's frame back
 
 
 def _nudge(widget) -> None:
@@ -125,7 +126,7 @@ class CloudView:
 
     # --- the answer in context ---------------------------------------------------------------------
     def show_context(self, result: QueryResult, overview: views.Camera, inset: bool = True) -> None:
-        """Labels of `result` in the main view now, and, with `inset`, INSET_DELAY_S later the inset seen from
+        """Labels of `result` in the main view now, and, with `inset`, the inset (refreshed next) seen from
         `overview` with the best region's box (a no-op when they already show this result)."""
         if self._context is result:
             return
@@ -151,8 +152,7 @@ class CloudView:
             self._schedule_inset()
 
     def _schedule_inset(self) -> None:
-        """Bring the inset up to date INSET_DELAY_S from now (the latest request wins): the main view's answer
-        reaches the screen first, and the inset's frame never delays it."""
+        """Bring the inset up to date on the main thread, INSET_DELAY_S from now (the latest request wins)."""
         if self._closing:
             return
         self._inset_gen += 1
