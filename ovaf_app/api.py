@@ -17,7 +17,7 @@ CLI's one-line messages. Configuration: the same project TOML files as the CLI (
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from .errors import OvafError
 from .query.config import QueryConfig
@@ -72,23 +72,45 @@ def train(scene: SceneStore, out: str | Path, config: str | Path | None = None, 
           labeler: str | None = None, device: str = "auto", progress: bool = False, force: bool = False) -> "Field":
     """Label (as the last `label`, or the project file's [label]) and train the scene's field into `out` (.ovaf,
     with its feature cache and FIELD.config.toml beside it), as `ovaf train` does; returns the loaded Field."""
-    from .config import field_config_toml, is_project_file, query_config_for
     from .field.config import FieldConfig
+
+    cfg = FieldConfig.from_file(config, preset) if config else FieldConfig.from_preset(preset or "default")
+    train_scene(scene, out, cfg, config, labeler, device=device, progress=progress, force=force)
+    return Field(scene, out)
+
+
+def train_scene(scene: SceneStore, out: str | Path, cfg, config: str | Path | None = None,
+                labeler: str | None = None, keyframes: str | None = None, device: str = "auto",
+                progress: bool = False, force: bool = False, resume: bool = False,
+                before_training: Callable[[], None] | None = None) -> Path:
+    """The training stage behind `ovaf train` and `train`: check every output before any work (the field, its
+    feature cache, checkpoint and FIELD.config.toml: writable, apart from the inputs), label the scene as
+    `training_label_request` says, and train the field with FieldConfig `cfg`; `before_training()` runs between
+    labelling and training. Returns `out`."""
+    from .config import field_config_toml, is_project_file, query_config_for, saved_config_path
+    from .field.features import features_path_for
+    from .field.io import checkpoint_path
     from .field.train import train_field
-    from .io_checks import check_writable
+    from .io_checks import check_apart, check_writable
     from .perception.pipeline import ensure_labels, training_label_request
 
     out = Path(out)
     if out.suffix != ".ovaf":
         raise OvafError(f"{out}: field files end in .ovaf")
-    check_writable(out, force)
-    cfg = FieldConfig.from_file(config, preset) if config else FieldConfig.from_preset(preset or "default")
-    request = training_label_request(scene, config, labeler)
+    # An existing field is replaced only on request; resuming an interrupted retrain of it is that request.
+    ckpt, feats, saved = checkpoint_path(out), features_path_for(out), saved_config_path(out)
+    check_writable(out, force or (resume and ckpt.is_file()))
+    for extra in (feats, ckpt, saved):
+        check_writable(extra, True)  # written beside the field: no FIFO, device or folder there
+    check_apart([out, feats, ckpt, saved], [scene.path, config])
+    request = training_label_request(scene, config, labeler, keyframes)
     labels = ensure_labels(scene, **request, progress=progress)
     query = query_config_for(None, config) if config and is_project_file(config) else QueryConfig()
-    train_field(scene, labels, out, cfg, device=device, progress=progress,
+    if before_training is not None:
+        before_training()
+    train_field(scene, labels, out, cfg, device=device, progress=progress, resume=resume,
                 saved_config=field_config_toml(scene, labels, request, cfg, query, out))
-    return Field(scene, out)
+    return out
 
 
 def load_field(scene: SceneStore, path: str | Path, config: QueryConfig | str | Path | None = None) -> "Field":

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from ..errors import OvafError
 from ..perception.base import LABELER_CHOICES
@@ -72,41 +71,22 @@ def busy_machine_hint() -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import field_config_toml, is_project_file, query_config_for, saved_config_path
-    from ..field.features import features_path_for
-    from ..field.train import train_field
-    from ..query.config import QueryConfig
-    from ..scene.store import SceneStore
-
+    from ..api import train_scene
     from ..device import resolve_device
-    from ..field.io import checkpoint_path
-    from ..io_checks import check_apart, check_writable
+    from ..field.features import features_path_for
+    from ..scene.store import SceneStore
 
     store = SceneStore(args.scene)
     cfg = build_config(args)
     resolve_device(args.device)  # a device this machine lacks is one line before any work
-    out = Path(args.out)
-    if out.suffix != ".ovaf":
-        raise OvafError(f"{out}: field files end in .ovaf")
-    # An existing field is replaced only on request; resuming an interrupted retrain of it is that request.
-    # All three files are checked before labelling and training, not after them.
-    ckpt, feats = checkpoint_path(out), features_path_for(out)
-    check_writable(out, args.force or (args.resume and ckpt.is_file()))
-    for extra in (feats, ckpt):
-        check_writable(extra, True)  # written beside the field: no FIFO, device or folder there
-    saved = saved_config_path(out)
-    check_writable(saved, True)
-    check_apart([out, feats, ckpt, saved], [args.scene, args.config])
-    from ..perception.pipeline import ensure_labels, training_label_request
 
-    settings = training_label_request(store, args.config, args.labeler, args.keyframes)
-    labels = ensure_labels(store, **settings, progress=not args.quiet)
-    query = query_config_for(None, args.config) if args.config and is_project_file(args.config) else QueryConfig()
-    hint = busy_machine_hint()
-    if hint and not args.quiet:
-        print(hint, file=sys.stderr)
-    train_field(store, labels, out, cfg, device=args.device, progress=not args.quiet, resume=args.resume,
-                saved_config=field_config_toml(store, labels, settings, cfg, query, out))
+    def hint() -> None:
+        note = busy_machine_hint()
+        if note and not args.quiet:
+            print(note, file=sys.stderr)
+
+    out = train_scene(store, args.out, cfg, args.config, args.labeler, args.keyframes, device=args.device,
+                      progress=not args.quiet, force=args.force, resume=args.resume, before_training=hint)
     from ..field.io import read_field_meta
 
     meta = read_field_meta(out)
