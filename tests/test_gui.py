@@ -183,12 +183,54 @@ def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained
 
 
 @pytest.mark.gui
+def test_gui_draws_a_big_cloud_at_a_level_of_detail_and_its_highlight_whole(oracle_scene, trained_field, tmp_path):
+    """Above --display-points the window draws a subset of the cloud, yet every selected point highlighted where
+    it projects, and Ctrl-click picks among all the scene's points."""
+    n = len(oracle_scene.cloud())
+    limit = max(1000, n // 5)
+    rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
+                        "--targets", "none", "--no-inset", "--display-points", str(limit))
+    assert rep["points"] == n and 0.9 * limit <= rep["displayed_points"] <= limit < n
+    assert rep["highlighted"] == rep["selected"] > 0  # the subset's share of the selection and the overlay's
+    sel = oracle_scene.cloud().xyz[_selected(trained_field, oracle_scene, rep)]
+    px, (x0, y0, w, h) = _project(rep["screenshot_camera"], sel)
+    want = np.zeros(img.shape[:2], np.uint8)
+    want[px[:, 1], px[:, 0]] = 1
+    lit = np.zeros(img.shape[:2], bool)
+    lit[y0:y0 + h, x0:x0 + w] = highlight_pixel_mask(img[y0:y0 + h, x0:x0 + w])
+    assert lit[want.astype(bool)].mean() > 0.6, "selected points drawn without the highlight"
+    near = cv2.dilate(want, np.ones((5, 5), np.uint8)).astype(bool)
+    assert lit[near].sum() >= 0.95 * lit.sum()
+    pick = rep["pick"]
+    assert pick["hit"] and 0 <= pick["index"] < n
+    (picked,), (x0, y0, _, _) = _project(rep["screenshot_camera"], oracle_scene.cloud().xyz[pick["index"]][None])
+    assert np.abs(picked - np.add(pick["hit_pixel"], (x0, y0))).max() <= 2, (picked, pick)
+
+
+def _selected(field: Path, store: SceneStore, rep: dict) -> np.ndarray:
+    """The points the headless query selects for the report's instruction (the GUI's answer, recomputed)."""
+    from ovaf_app.query.engine import QueryEngine
+
+    res = QueryEngine(store, field).run([rep["query"]])[0]
+    assert len(res.selected) == rep["selected"]
+    return np.asarray(res.selected)
+
+
+def test_gui_display_points_below_the_minimum_is_one_line_exit_2(oracle_scene):
+    proc = subprocess.run([sys.executable, "app.py", "gui", str(oracle_scene.path), "--display-points", "10"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "--display-points" in lines[0], proc.stderr
+
+
+@pytest.mark.gui
 def test_gui_shows_a_cloud_of_over_a_million_points(tmp_path):
     from ovaf_app.render import testscene
 
     store = SceneStore(testscene.make_scene(tmp_path / "dense", n_points=1_100_000))
     assert len(store.cloud()) > 1_000_000
-    rep, img = _run_gui(tmp_path, store.path)
+    rep, img = _run_gui(tmp_path, store.path, "--display-points", "2000000")  # all of them drawn
+    assert rep["displayed_points"] == len(store.cloud())
     _assert_scene_shown(rep, img, store)
 
 

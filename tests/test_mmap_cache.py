@@ -92,9 +92,14 @@ def test_mapped_cache_equals_loaded_and_bad_files_are_refused(scene_field, tmp_p
         FeatureCache.load(bad, mmap=True)
 
 
+@pytest.mark.parametrize("chunk", [None, 1000])  # one sum; chunks of 1000 values (the check's cast temporary)
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
-def test_all_finite_is_exact_for_every_dtype(dtype):
+def test_all_finite_is_exact_for_every_dtype(dtype, chunk, monkeypatch):
+    from ovaf_app.field import features
     from ovaf_app.field.features import all_finite
+
+    if chunk is not None:
+        monkeypatch.setattr(features, "FINITE_CHUNK", chunk)
 
     x = (torch.rand(2000, 32) * 100 - 50).to(dtype)
     assert all_finite(x) and all_finite(x[:0])
@@ -106,6 +111,9 @@ def test_all_finite_is_exact_for_every_dtype(dtype):
         assert not all_finite(y), (dtype, bad)
     y = x.clone()
     y[0, 0], y[1, 1] = float("inf"), -float("inf")  # their sum is NaN: still refused
+    assert not all_finite(y)
+    y = x.clone()
+    y[0, 0], y[-1, -1] = float("inf"), -float("inf")  # ... in different chunks too
     assert not all_finite(y)
 
 

@@ -9,7 +9,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import OvafError
-from ..gui.settings import COLOR_MODES, TARGET_STYLES
+from ..gui.settings import COLOR_MODES, DISPLAY_POINTS, MIN_DISPLAY_POINTS, TARGET_STYLES
 
 HEADLESS_HINT = ("run headless with `ovaf render SCENE --field FIELD --text \"...\" --out OUT.png`, "
                  "or start a virtual display: `xvfb-run -a ovaf gui ...`")
@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", choices=TARGET_STYLES, default="arrows", help="grasp-target glyphs")
     p.add_argument("--no-inset", dest="inset", action="store_false",
                    help="highlight mode: no inset with the room's overview and the answer marked (shown by default)")
+    p.add_argument("--display-points", type=int, default=DISPLAY_POINTS, metavar="N",
+                   help=f"draw at most N points of a bigger cloud (a level of detail; its highlight is drawn at full "
+                        f"resolution, picking uses every point; default {DISPLAY_POINTS:,})")
     p.add_argument("--size", default="1280x800", metavar="WxH", help="window size")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log cloud, scores, regions and targets of each answer to a Rerun file")
     p.add_argument("--rerun-connect", metavar="ADDR", help="also stream each answer to a running Rerun viewer "
@@ -60,6 +63,8 @@ def validate(args: argparse.Namespace) -> None:
         args.query = validate_texts([args.query])[0]  # a blank instruction is refused as `query` refuses it
     if args.threshold is not None and not math.isfinite(args.threshold):
         raise OvafError(f"--threshold must be a finite number, got {args.threshold}")
+    if args.display_points < MIN_DISPLAY_POINTS:
+        raise OvafError(f"--display-points must be at least {MIN_DISPLAY_POINTS:,}, got {args.display_points}")
     if args.timeout is not None and not args.timeout > 0:
         raise OvafError(f"--timeout must be > 0 seconds, got {args.timeout}")
     if args.rerun_connect:
@@ -112,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
                             report=Path(args.report) if args.report else None, quit=args.quit,
                             repeat=max(0, args.repeat), force=args.force, timeout_s=args.timeout) if automated else None
     settings = Settings(color_mode=args.color, target_style=args.targets, inset=args.inset,
+                        display_points=args.display_points,
                         threshold_mode="manual" if args.threshold is not None else "auto",
                         manual_threshold=args.threshold if args.threshold is not None else 0.5)
     from ..render.offscreen import ensure_runtime_dir, quiet_native

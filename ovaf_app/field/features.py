@@ -180,6 +180,9 @@ def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True) -
                                 "retrain the field")
 
 
+FINITE_CHUNK = 1 << 22  # all_finite sums this many elements at a time (a cast temporary of at most 32 MB)
+
+
 def all_finite(x: torch.Tensor) -> bool:
     """Whether every value is finite, in one read of `x` and no temporary of its size: the sum in a wider type
     (float32 for float16, float64 otherwise) is finite exactly when every term is, as no sum of fewer than 5e33
@@ -187,7 +190,11 @@ def all_finite(x: torch.Tensor) -> bool:
     if x.numel() == 0:
         return True
     wide = torch.float32 if x.dtype == torch.float16 else torch.float64
-    return bool(torch.isfinite(torch.sum(x, dtype=wide)))
+    flat = x.reshape(-1)
+    total = torch.zeros((), dtype=wide)
+    for start in range(0, flat.numel(), FINITE_CHUNK):  # torch.sum(dtype=) casts its whole input first
+        total += torch.sum(flat[start:start + FINITE_CHUNK], dtype=wide)
+    return bool(torch.isfinite(total))
 
 
 _DTYPES = {"F16": np.float16, "F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64,

@@ -190,7 +190,8 @@ class Harness:
         ans = ctl.model.answer
         if ans is not None:
             res = ctl.result_now()
-            hl = np.all(np.abs(ctl.cloud_view.colours_linear() - srgb_to_linear(HIGHLIGHT_RGB)[None]) < 1e-4, axis=1)
+            drawn = np.concatenate([ctl.cloud_view.colours_linear(), ctl.cloud_view.overlay_colours_linear()])
+            hl = np.all(np.abs(drawn - srgb_to_linear(HIGHLIGHT_RGB)[None]) < 1e-4, axis=1)
             ctl.report.update(query=res.query, threshold=float(res.threshold), mode=res.mode,
                               selected=int(len(res.selected)), highlighted=int(hl.sum()),
                               regions=[{"score": float(r.score), "points": int(len(r.point_indices)),

@@ -21,8 +21,8 @@ import numpy as np
 
 from ..errors import OvafError
 from ..render import views
-from ..render.colors import point_colors, selected_indices
-from ..render.geometry import target_meshes
+from ..render.colors import HIGHLIGHT_RGB, point_colors, selected_indices
+from ..render.geometry import level_of_detail, target_meshes
 from ..render.layout import region_label
 from .automation import Automation, Harness
 from .exports import Exports
@@ -101,8 +101,17 @@ class Controller(Exports):
         if key == self._colour_key:
             return  # the cloud already shows these colours: no second upload of a big cloud
         self._colour_key, self._colour_answer = key, ans  # holding the answer keeps its id from being reused
-        self.cloud_view.set_colours(point_colors(self.model.store.cloud().rgb, ans.result if ans else None,
-                                                 self.settings.color_mode, self._threshold()))
+        cloud, lod, mode = self.model.store.cloud(), self.cloud_view.lod, self.settings.color_mode
+        res = ans.result if ans else None
+        overlay = None
+        if lod is not None and res is not None and mode == "highlight":  # the highlight at full resolution
+            sel = selected_indices(res, self._threshold())
+            drawn = lod[np.minimum(np.searchsorted(lod, sel), len(lod) - 1)] == sel  # lod is sorted
+            sel = sel[~drawn]
+            thin = level_of_detail(len(sel), self.settings.display_points)
+            sel = sel if thin is None else sel[thin]
+            overlay = (cloud.xyz[sel], np.broadcast_to(HIGHLIGHT_RGB, (len(sel), 3)))
+        self.cloud_view.set_colours(point_colors(cloud.rgb, res, mode, self._threshold(), indices=lod), overlay)
 
     def _show_regions(self) -> None:
         ans = self.model.answer
@@ -131,18 +140,19 @@ class Controller(Exports):
 
         def load():
             store = prefetched.result() if prefetched is not None else SessionModel.load_scene(scene)
-            return store, SessionModel.display(store, width, height)
+            return store, SessionModel.display(store, width, height, self.settings.display_points)
         self.worker.submit("load", load, lambda loaded: self._on_scene(*loaded, field_path, t0), self.on_error)
 
     def _on_scene(self, store, display, field_path, t0: float) -> None:
         self.model.set_loaded(Loaded(store, None, None, time.perf_counter() - t0))
         cloud = store.cloud()
-        geom, cam = display
+        geom, lod, cam = display
         self._colour_key = None
-        self.cloud_view.show_cloud(geom, cam, self.settings.point_size)
+        self.cloud_view.show_cloud(geom, cam, self.settings.point_size, lod)
         self._show_regions()
         self.apply_settings()
-        self.report.update(scene=str(store.path), points=len(cloud), load_scene_s=time.perf_counter() - t0)
+        self.report.update(scene=str(store.path), points=len(cloud), load_scene_s=time.perf_counter() - t0,
+                           displayed_points=len(cloud) if lod is None else len(lod))
         if field_path is None:
             self.status(f"{store.name}: {len(cloud):,} points. No field: open one (File > Open field...) to run instructions.")
             if self.harness:

@@ -16,6 +16,9 @@ from ..query.result import QueryResult
 from ..scene.store import SceneStore
 
 
+PICK_CHUNK = 1 << 20  # nearest_point scans the cloud this many points at a time
+
+
 @dataclass
 class Loaded:
     store: SceneStore
@@ -40,7 +43,6 @@ class SessionModel:
         self.engine = None
         self.field_path: Path | None = None
         self.answer: Answer | None = None
-        self._tree = None
 
     # --- worker-thread calls -------------------------------------------------------------------
     @staticmethod
@@ -50,13 +52,16 @@ class SessionModel:
         return store
 
     @staticmethod
-    def display(store: SceneStore, width: int, height: int):
-        """(tensor point cloud with display colours, overview Camera for a width x height view) of the scene."""
-        from ..render.geometry import cloud_geometry
+    def display(store: SceneStore, width: int, height: int, max_points: int):
+        """(tensor point cloud with display colours of at most `max_points` of the scene's points, the indices
+        of the points it holds or None for all, overview Camera for a width x height view)."""
+        from ..render.geometry import cloud_geometry, level_of_detail
         from ..render.views import overview_camera
 
         cloud = store.cloud()
-        return cloud_geometry(cloud.xyz, cloud.rgb), overview_camera(store, width, height)
+        lod = level_of_detail(len(cloud), max_points)
+        xyz, rgb = (cloud.xyz, cloud.rgb) if lod is None else (cloud.xyz[lod], cloud.rgb[lod])
+        return cloud_geometry(xyz, rgb), lod, overview_camera(store, width, height)
 
     @staticmethod
     def load_field(store: SceneStore, field_path: str | Path | None) -> object | None:
@@ -84,13 +89,17 @@ class SessionModel:
         return ans
 
     def nearest_point(self, xyz: np.ndarray) -> tuple[int, float]:
-        """Index of the cloud point nearest a picked world position, and its distance."""
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self.store.cloud().xyz)
-        d, i = self._tree.query(np.asarray(xyz, np.float64).reshape(3))
-        return int(i), float(d)
+        """Index of the cloud point nearest a picked world position (the lowest on ties), and its distance:
+        all of the scene's points, drawn or not, in chunks (no search tree to build for one click)."""
+        pts = self.store.cloud().xyz
+        p = np.asarray(xyz, np.float32).reshape(1, 3)
+        best, best_d2 = -1, np.inf
+        for start in range(0, len(pts), PICK_CHUNK):
+            d2 = np.square(pts[start:start + PICK_CHUNK] - p).sum(1)
+            k = int(np.argmin(d2))
+            if d2[k] < best_d2:
+                best, best_d2 = start + k, float(d2[k])
+        return best, float(np.sqrt(best_d2))
 
     @staticmethod
     def gt_part(store: SceneStore, index: int) -> int | None:
@@ -115,4 +124,3 @@ class SessionModel:
     def set_loaded(self, loaded: Loaded) -> None:
         self.store, self.engine, self.field_path = loaded.store, loaded.engine, loaded.field_path
         self.answer = None
-        self._tree = None

@@ -1,15 +1,19 @@
 """The 3D view's content: the cloud (a tensor point cloud updated in place), the grasp-target glyphs,
 the camera (look-at, animated flights) and depth picking (render_to_depth_image + unproject).
 
+A cloud of more points than the GUI draws (Settings.display_points) is drawn at a level of detail: a subset
+(render.geometry.level_of_detail) with its highlighted points added on top at full resolution (OVERLAY).
+Picking unprojects the drawn depth and takes the nearest of all the scene's points (model.nearest_point).
+
 An answer in highlight mode is shown in context with render's pieces (render/layout.py), the two pictures'
 roles swapped: the main view flies to the close-up of the best region (views.region_camera) and labels the
 regions (layout.region_label); the inset view (a second SceneWidget at layout.inset_box of the main view) is
 the room's overview (views.overview_camera) with the best region's box (layout.region_corners), the same cloud,
 colours and glyphs. (With the overview in the main view, Enter to pixels would not stay within the GUI's
-latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset draws an evenly spaced subset of the
-cloud (INSET_MAX_POINTS, uploaded on the first answer); its refresh is posted to the main thread right after
-the main view's update, so both reach the screen in the answer's frame (a delayed refresh held that frame back:
-docs/DECISIONS.md, #21)."""
+latency goal on a software renderer: docs/DECISIONS.md, #21.) The inset draws a subset of the drawn cloud
+(level_of_detail, INSET_MAX_POINTS, uploaded on the first answer); its refresh is posted to the main thread
+right after the main view's update, so both reach the screen in the answer's frame (a delayed refresh held
+that frame back: docs/DECISIONS.md, #21)."""
 from __future__ import annotations
 
 import threading
@@ -21,12 +25,13 @@ import numpy as np
 from ..query.result import QueryResult
 from ..render import views
 from ..render.colors import srgb_to_linear
-from ..render.geometry import box_outline, material
+from ..render.geometry import box_outline, level_of_detail, material
 from ..render.layout import FRAME_RGB, MAX_LABELS, region_corners, region_label
 
 CLOUD = "cloud"
+OVERLAY = "highlight_overlay"  # a cloud drawn at a level of detail: its highlighted points, all of them, on top
 BOX = "answer_box"
-INSET_MAX_POINTS = 50_000  # the inset's overview draws an evenly spaced subset of at most this many points
+INSET_MAX_POINTS = 50_000  # the inset's overview draws a subset (level_of_detail) of at most this many points
 INSET_DELAY_S = 0.0        # the inset's refresh is posted at once: a later one held the answer's frame back
 
 
@@ -48,6 +53,8 @@ class CloudView:
         self.o3d, self.app, self.window, self.widget3d, self.inset3d = o3d, app, window, widget3d, inset3d
         self.rendering = o3d.visualization.rendering
         self.geom = None       # the displayed tensor point cloud
+        self.lod = None        # indices (M,) of the cloud's points it holds (a level of detail); None: all of them
+        self._overlay = None   # the OVERLAY tensor point cloud, or None
         self._n_targets = 0
         self._fly_gen = 0
         self._inset_cloud = False  # whether the inset holds its subset of the cloud (_inset_idx, _inset_geom)
@@ -77,34 +84,47 @@ class CloudView:
             self.window.set_needs_layout()
         for scene in self._scenes():
             scene.clear_geometry()
-        self._inset_cloud, self._n_targets = False, 0
+        self._inset_cloud, self._n_targets, self._overlay = False, 0, None
 
     def closing(self) -> None:
         """The window is about to close: no inset refresh is posted to it from now on."""
         self._closing = True
         self._inset_gen += 1
 
-    def show_cloud(self, geom, cam: views.Camera, point_size: float) -> None:
-        """Replace everything shown by `geom` (colours already set), seen from `cam`."""
+    def show_cloud(self, geom, cam: views.Camera, point_size: float, lod: np.ndarray | None = None) -> None:
+        """Replace everything shown by `geom` (colours already set), seen from `cam`; `lod`: the indices of the
+        scene's points `geom` holds, None when it holds them all."""
         self._reset()
         self._point_size = point_size
-        self.geom = geom
+        self.geom, self.lod = geom, lod
         self.scene.add_geometry(CLOUD, geom, material(point_size=point_size))
         self.widget3d.setup_camera(50.0, self.scene.bounding_box, self.scene.bounding_box.get_center())
         self.look(cam)
 
     def clear(self) -> None:
         self._reset()
-        self.geom = self._inset_geom = None  # free the tensors before Open3D's exit-time leak check
+        self.geom = self._inset_geom = self.lod = None  # free the tensors before Open3D's exit-time leak check
 
     def set_point_size(self, size: float) -> None:
         self._point_size = size
         self.scene.modify_geometry_material(CLOUD, material(point_size=size))
+        if self._overlay is not None:
+            self.scene.modify_geometry_material(OVERLAY, material(point_size=size))
 
-    def set_colours(self, colours_u8: np.ndarray) -> None:
-        """Per-point display colours (N,3) uint8, sRGB (the inset's follow in `_refresh_inset`)."""
+    def set_colours(self, colours_u8: np.ndarray, overlay: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Display colours (M,3) uint8 sRGB of the drawn points (all, or `lod`'s), and `overlay` ((K,3) xyz,
+        (K,3) uint8 sRGB) or None: points drawn on top of them (the highlight of a cloud drawn at a level of
+        detail). The inset's colours follow in `_refresh_inset`."""
         self.geom.point.colors = self.o3d.core.Tensor(srgb_to_linear(colours_u8))
         self.scene.scene.update_geometry(CLOUD, self.geom, self.rendering.Scene.UPDATE_COLORS_FLAG)
+        if self._overlay is not None:
+            self.scene.remove_geometry(OVERLAY)
+            self._overlay = None
+        if overlay is not None and len(overlay[0]):
+            xyz = self.o3d.core.Tensor(np.ascontiguousarray(overlay[0], np.float32))
+            self._overlay = self.o3d.t.geometry.PointCloud(xyz)
+            self._overlay.point.colors = self.o3d.core.Tensor(srgb_to_linear(overlay[1]))
+            self.scene.add_geometry(OVERLAY, self._overlay, material(point_size=self._point_size))
         self._redraw()
 
     def _redraw(self) -> None:
@@ -114,8 +134,12 @@ class CloudView:
             self._schedule_inset()
 
     def colours_linear(self) -> np.ndarray:
-        """The colours the cloud is drawn with (N,3) float, linear."""
+        """The colours the cloud is drawn with (M,3) float, linear (the overlay's not included)."""
         return np.asarray(self.geom.point.colors.numpy())
+
+    def overlay_colours_linear(self) -> np.ndarray:
+        """The colours the overlay's points are drawn with (K,3) float, linear; (0,3) without an overlay."""
+        return np.zeros((0, 3), np.float32) if self._overlay is None else np.asarray(self._overlay.point.colors.numpy())
 
     def show_targets(self, meshes: list) -> None:
         for i in range(self._n_targets):
@@ -178,7 +202,9 @@ class CloudView:
             return
         if not self._inset_cloud:  # first answer: the inset gets its subset of the cloud
             n = len(self.geom.point.positions)
-            self._inset_idx = np.arange(0, n, max(1, -(-n // INSET_MAX_POINTS)))
+            self._inset_idx = level_of_detail(n, INSET_MAX_POINTS)
+            if self._inset_idx is None:
+                self._inset_idx = np.arange(n)
             self._inset_geom = self.o3d.t.geometry.PointCloud(
                 self.o3d.core.Tensor(self.geom.point.positions.numpy()[self._inset_idx]))
             self._inset_geom.point.colors = self.o3d.core.Tensor(self.colours_linear()[self._inset_idx])

@@ -10,7 +10,9 @@ process so its time and peak RSS are its own, as a user's `ovaf query` / `ovaf g
   query          a fresh open maps it (engine_load_s_10m), then timed new instructions (p50) and, in the same
                  process, the memory read bandwidth: query_floor_ms_10m = prepared coefficient bytes / bandwidth
   gui            `ovaf gui --query ... --quit` under Xvfb: gui_open_s_10m = the app's scene + field load time
-                 (the process's start-up of Python and Open3D before it is apart, gui_process_s_10m)
+                 (the process's start-up of Python and Open3D before it is apart, gui_process_s_10m), its
+                 peak RSS (gui_peak_rss_mb_10m: with the pages of the mapped feature cache it has read) and
+                 peak anonymous memory (gui_peak_anon_mb_10m: without them)
 """
 from __future__ import annotations
 
@@ -149,6 +151,7 @@ def _gui(scene: Path, field: Path, tmp: Path) -> dict:
     errf = tmp / "gui-stderr.txt"
     with open(errf, "w") as fh:
         proc = subprocess.Popen(cmd, cwd=str(ROOT), stdout=subprocess.DEVNULL, stderr=fh)
+        peak_anon = _watch_anon(proc.pid)
         _, status, usage = os.wait4(proc.pid, 0)  # peak RSS of the largest process of the tree (the app)
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall, rss, err = time.perf_counter() - t0, usage.ru_maxrss / 1024.0, errf.read_text()
@@ -159,7 +162,35 @@ def _gui(scene: Path, field: Path, tmp: Path) -> dict:
     return {"gui_open_s_10m": round(rep.get("load_scene_s", 0.0) + rep.get("load_field_s", 0.0), 2),
             "gui_load_scene_s_10m": round(rep.get("load_scene_s", 0.0), 2),
             "gui_load_field_s_10m": round(rep.get("load_field_s", 0.0), 2),
-            "gui_process_s_10m": round(wall, 2), "gui_peak_rss_mb_10m": round(rss, 1)}
+            "gui_process_s_10m": round(wall, 2), "gui_peak_rss_mb_10m": round(rss, 1),
+            "gui_peak_anon_mb_10m": round(peak_anon, 1), "gui_displayed_points_10m": rep.get("displayed_points")}
+
+
+def _watch_anon(pid: int, interval_s: float = 0.2) -> float:
+    """The largest anonymous resident memory (MB) seen in any process of `pid`'s tree until `pid` exits: peak
+    RSS less the mapped files' pages (the feature cache's, which the kernel can drop and read again)."""
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+    except psutil.NoSuchProcess:
+        return 0.0
+    peak = 0.0
+    while True:
+        try:
+            if root.status() == psutil.STATUS_ZOMBIE:
+                break
+        except psutil.NoSuchProcess:
+            break
+        for p in [root] + root.children(recursive=True):
+            try:
+                with open(f"/proc/{p.pid}/status") as fh:
+                    anon = next((int(line.split()[1]) for line in fh if line.startswith("RssAnon:")), 0)
+            except OSError:
+                continue
+            peak = max(peak, anon / 1024.0)
+        time.sleep(interval_s)
+    return peak
 
 
 def run(quick: bool = False) -> dict:

@@ -46,20 +46,31 @@ def heatmap(scores: np.ndarray, lo: float | None = None, hi: float | None = None
 
 
 def point_colors(rgb: np.ndarray, result: QueryResult | None, mode: str = "highlight",
-                 threshold: float | None = None) -> np.ndarray:
-    """Display colours (N,3) uint8 for the cloud under `mode`.
+                 threshold: float | None = None, indices: np.ndarray | None = None) -> np.ndarray:
+    """Display colours (N,3) uint8 for the cloud under `mode`, or (len(indices),3) for the points `indices`
+    only (a displayed subset: gui level of detail).
 
     highlight: the result's selected points (or, with `threshold`, points scoring above it) in HIGHLIGHT_RGB,
-    every other point dimmed; heatmap: all points by score; rgb (or no result): the captured colours.
+    every other point dimmed; heatmap: all points by score (its range from the points coloured); rgb (or no
+    result): the captured colours.
     """
     if mode not in COLOR_MODES:
         raise ValueError(f"colour mode {mode!r} not in {COLOR_MODES.names()}")
+    rgb = np.asarray(rgb, np.uint8)
+    if indices is not None:
+        rgb = rgb[indices]
     if result is None or mode == "rgb":
-        return np.asarray(rgb, np.uint8)
+        return rgb
     if mode == "heatmap":
-        return heatmap(result.scores)
+        return heatmap(result.scores if indices is None else np.asarray(result.scores)[indices])
     out = dimmed(rgb)
-    out[selected_indices(result, threshold)] = HIGHLIGHT_RGB
+    sel = selected_indices(result, threshold)
+    if indices is None:
+        out[sel] = HIGHLIGHT_RGB
+    else:
+        mask = np.zeros(len(result.scores), bool)
+        mask[sel] = True
+        out[mask[indices]] = HIGHLIGHT_RGB
     return out
 
 

@@ -24,6 +24,16 @@ def cloud_geometry(xyz: np.ndarray, colors_u8: np.ndarray):
     return pc
 
 
+def level_of_detail(n: int, max_points: int, seed: int = 0) -> np.ndarray | None:
+    """Sorted indices (M,) int64 of a subset of at most `max_points` of `n` points, each kept with the same
+    chance (a fixed seed: the same subset every time), so the density thins evenly whatever order the cloud is
+    stored in; None when all `n` fit."""
+    if n <= max_points:
+        return None
+    keep = np.flatnonzero(np.random.default_rng(seed).random(n, dtype=np.float32) < max_points / n)
+    return keep[:max_points].astype(np.int64)
+
+
 def glyph_length(result: QueryResult) -> float:
     """Arrow/frame size from the regions' sizes: visible next to the part, never dwarfing the scene."""
     sizes = [float(np.max(r.extent)) for r in result.regions if r.target is not None]
