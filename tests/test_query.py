@@ -178,6 +178,26 @@ def test_regions_split_separated_blobs_and_rank_by_score_mass():
     np.testing.assert_allclose(regions[0].centroid, b.mean(0), atol=1e-6)
 
 
+def test_touching_instances_part_at_the_region_cell_and_the_engine_uses_its_config(oracle):
+    """Two cupboard doors 2.5 cm apart: one region on a 3-voxel grid, two on the default 1.5-voxel grid."""
+    g = np.stack(np.meshgrid(np.arange(0, 0.4, 0.01), np.arange(0, 0.4, 0.01), indexing="ij"), -1).reshape(-1, 2)
+    door = np.c_[g[:, 0], np.zeros(len(g)), g[:, 1]]
+    xyz = np.concatenate([door, door + [0.39 + 0.025, 0, 0]]).astype(np.float32)
+    scores = np.full(len(xyz), 0.8, np.float32)
+    sel = np.arange(len(xyz))
+    store, cache, _ = oracle
+    voxel = store.voxel
+    xyz *= voxel / 0.01  # the same layout in the scene's voxels
+    cells = {}
+    for cfg in (QueryConfig(region_cell_voxels=3.0), QueryConfig()):
+        cell = QueryEngine.from_cache(store, cache, cfg).region_cell
+        assert cell == pytest.approx(max(cfg.region_cell_voxels * voxel, 0.0075))
+        cells[cfg.region_cell_voxels] = len(find_regions(xyz, scores, sel, 0.5, radius=cell))
+    assert cells == {3.0: 1, 1.5: 2}
+    with pytest.raises(OvafError, match="region_cell_voxels"):
+        QueryConfig(region_cell_voxels=0)
+
+
 def test_grasp_target_approach_opposes_normal_and_quaternion_matches_pose(oracle):
     # A thin vertical bar (a handle) on the plane y = 0, seen from -y: normals are -y.
     ys = np.zeros(60)

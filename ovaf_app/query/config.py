@@ -12,6 +12,9 @@ from ..errors import OvafError
 from .threshold import ThresholdConfig
 
 
+MIN_REGION_CELL_M = 0.0075  # the regions' grid cell in metres at the least (QueryConfig.region_cell_voxels)
+
+
 @dataclass(frozen=True)
 class QueryConfig:
     visual_weight: float = 1.0
@@ -25,6 +28,10 @@ class QueryConfig:
     """Share of the labels' own per-point embeddings in each head's score, in 0..1 (0 = the field alone)."""
     max_regions: int = 10
     """Regions (each with a grasp target) kept per query, best first."""
+    region_cell_voxels: float = 1.5
+    """Cell of the grid that parts the selection into regions, in scene voxels (at least MIN_REGION_CELL_M):
+    selected points in the same or touching cells form one region, so smaller cells part touching instances
+    (two doors of a cupboard) and larger ones bridge holes in a part."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
@@ -35,6 +42,8 @@ class QueryConfig:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")
         if self.visual_weight < 0 or self.affordance_weight < 0:
             raise OvafError("query config: head weights must be >= 0")
+        if not float(self.region_cell_voxels) > 0:
+            raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if int(self.max_regions) < 1:
             raise OvafError(f"query config: max_regions must be >= 1, got {self.max_regions}")
 

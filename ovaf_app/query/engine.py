@@ -43,7 +43,7 @@ from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .regions import find_regions
 from .result import QueryResult
-from .config import QueryConfig
+from .config import MIN_REGION_CELL_M, QueryConfig
 from .threshold import select
 
 MAX_QUERY_CHARS = 1000
@@ -174,7 +174,8 @@ class QueryEngine:
         self.text_encoder = TextEncoder.load(cache.meta.get("text_encoder"))
         self.visual_encoder = (load_visual_text_encoder(str(cache.meta.get("visual_encoder", "")), self.text_encoder)
                                if "visual" in self.weights else None)
-        self.radius = max(3.0 * store.voxel, 0.015)
+        self.radius = max(3.0 * store.voxel, 0.015)  # a grasp target's neighbourhood
+        self.region_cell = max(float(config.region_cell_voxels) * store.voxel, MIN_REGION_CELL_M)
         self.max_regions = int(config.max_regions)
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = Knowledge.load()
@@ -280,7 +281,8 @@ class QueryEngine:
             s = np.ascontiguousarray(all_scores[:, j]) if all_scores.shape[1] > 1 else all_scores[:, 0]
             sel = select(s, threshold=threshold, top_k=top_k, cfg=self.threshold_config)
             t1 = time.perf_counter()
-            regions = find_regions(xyz, s, sel.indices, sel.threshold, radius=self.radius, max_regions=self.max_regions)
+            regions = find_regions(xyz, s, sel.indices, sel.threshold, radius=self.region_cell,
+                                   max_regions=self.max_regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
