@@ -5,6 +5,7 @@ Variants (`VARIANTS`) are the ablations of the evaluation. `from_file` reads a J
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -12,6 +13,8 @@ from typing import Any
 from ..errors import InputError
 from ..io_read import read_config_file
 from ..registry import Registry
+
+MAX_LOG2_TABLE = 22  # FieldConfig.for_scene grows the hash tables up to 2^22 rows a level
 
 # The field's variants (the paper's ablations); the rules behind each name are FieldConfig's properties and
 # field/model.py's fusion.
@@ -39,6 +42,14 @@ class FieldConfig:
     """Cells across the box at the coarsest level."""
     finest_resolution: int = 256
     """Cells across the box at the finest level (levels are spaced geometrically in between)."""
+    scale_extent_m: float = 8.0
+    """The box extent (longest axis, metres) the resolutions are for: a longer box (a floor of rooms) gets
+    base_resolution and finest_resolution times extent / scale_extent_m, so its cells keep their size in metres
+    (0: never scaled). Single rooms stay below it."""
+    scale_points: int = 200_000
+    """The labelled points log2_table and the step counts are for: more points add ceil(log2(points /
+    scale_points)) to log2_table (up to MAX_LOG2_TABLE) and multiply max_steps and min_steps by points /
+    scale_points, so every point is still drawn about as often (0: never scaled). Single rooms stay below it."""
     radius: float = 0.1
     """Spherical neighbourhood: K fixed offsets on a sphere of this radius (metres)."""
     neighbours: int = 4
@@ -140,6 +151,22 @@ class FieldConfig:
     @property
     def uses_heat(self) -> bool:
         return self.variant != "visual_only"
+
+    def for_scene(self, extent_m: float, n_points: int) -> "FieldConfig":
+        """These settings for a scene box of longest axis `extent_m` metres and `n_points` labelled points:
+        resolutions, table size and step counts scaled as scale_extent_m and scale_points say (unchanged up to
+        them)."""
+        out: dict[str, Any] = {}
+        if self.scale_extent_m > 0 and extent_m > self.scale_extent_m:
+            f = float(extent_m) / self.scale_extent_m
+            out.update(base_resolution=int(round(self.base_resolution * f)),
+                       finest_resolution=int(round(self.finest_resolution * f)))
+        if self.scale_points > 0 and n_points > self.scale_points:
+            f = float(n_points) / self.scale_points
+            grown = min(self.log2_table + math.ceil(math.log2(f)), MAX_LOG2_TABLE)
+            out.update(log2_table=max(self.log2_table, grown), max_steps=math.ceil(self.max_steps * f),
+                       min_steps=math.ceil(self.min_steps * f))
+        return replace(self, **out) if out else self
 
     # --- construction ---------------------------------------------------------------------------
     @staticmethod

@@ -273,6 +273,7 @@ def train_field(store, labels: LabelSet, out: str | Path, config: FieldConfig | 
     if dev == "cpu":
         keep_freed_memory()
     bounds = scene_bounds(store, labels, cfg.radius)
+    cfg = cfg.for_scene(float(np.max(np.subtract(bounds[1], bounds[0]))), len(labels))  # a floor: more capacity
     meta = field_meta(store, labels, cfg, bounds)
     data = TrainData.build(labels, cfg, dev)
     model = build_model(cfg, labels, bounds, dev, data)

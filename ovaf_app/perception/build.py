@@ -15,7 +15,8 @@ colour looked up through the colour intrinsics, as in scene.fusion.backproject).
 smallest detection mask covering it (det id) and, inside that mask, the affordance of the smallest
 region covering it (the more specific part: a handle's region inside a door's); other pixels get the
 explicit background id 0 (inside a detection, or det id -1 outside all), with weight background_weight.
-Per frame, a budget of target_points / frames points is drawn: 60 % from regions, 15 % from detection
+Per frame, a budget of target_points / frames points is drawn (target_points grown with clouds of more than
+reference_cloud points: BuildConfig.for_cloud): 60 % from regions, 15 % from detection
 background, 25 % from outside detections (unused quota moves to the other
 groups); region pixels are drawn with probability ~ 1/sqrt(region size), so small parts (handles,
 knobs, buttons) get enough points.
@@ -23,7 +24,7 @@ knobs, buttons) get enough points.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
@@ -45,7 +46,9 @@ class BuildConfig:
     t: float = 0.4                   # dynamic weight centre
     s: float = 0.1                   # dynamic weight scale
     background_weight: float = 0.3   # loss weight of background points (id 0)
-    target_points: int = 200_000     # total points over the scene
+    target_points: int = 200_000     # total points over a scene whose cloud has up to reference_cloud points
+    reference_cloud: int = 800_000   # a bigger cloud (a floor of rooms) gets target_points x its points / this,
+    #                                  a room's density of labels (0: never scaled)
     region_share: float = 0.6
     detection_share: float = 0.15    # background inside detections; the rest (0.25) is outside detections
     min_depth: float = 0.1
@@ -53,6 +56,13 @@ class BuildConfig:
     seed: int = 0
     halo_share: float = 0.5          # perception/refine.py: a label owns a segment at this vote share; 0 = off
     halo_min_owned: int = 20         # samples on owned segments that make a label's other samples halo
+
+    def for_cloud(self, n_cloud: int) -> "BuildConfig":
+        """These settings for a scene cloud of `n_cloud` points: target_points scaled by n_cloud /
+        reference_cloud beyond reference_cloud points."""
+        if self.reference_cloud <= 0 or n_cloud <= self.reference_cloud:
+            return self
+        return replace(self, target_points=math.ceil(self.target_points * n_cloud / self.reference_cloud))
 
     @staticmethod
     def from_dict(d: dict[str, Any] | None) -> "BuildConfig":
@@ -65,6 +75,8 @@ class BuildConfig:
             raise OvafError(f"build config: tau_mode must be one of {TAU_MODES}")
         if cfg.s <= 0 or cfg.target_points < 1:
             raise OvafError("build config: s must be > 0 and target_points >= 1")
+        if cfg.reference_cloud < 0:
+            raise OvafError(f"build config: reference_cloud must be >= 0, got {cfg.reference_cloud}")
         if not 0.0 <= cfg.halo_share <= 1.0 or cfg.halo_min_owned < 1:
             raise OvafError("build config: halo_share must be in 0..1 and halo_min_owned >= 1")
         return cfg

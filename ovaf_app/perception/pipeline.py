@@ -214,7 +214,8 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
 
     t0 = time.perf_counter()
     try:
-        ls = build_labelset((store.load_frame(i) for i in positions), lab, text, n, build_cfg, meta, on_frame)
+        ls = build_labelset((store.load_frame(i) for i in positions), lab, text, n,
+                            build_cfg.for_cloud(len(store.cloud())), meta, on_frame)
         ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned)
         ls.meta["seconds"] = round(time.perf_counter() - t0, 3)
         if rec is not None:
