@@ -75,3 +75,12 @@ def test_ingest_floor_writes_a_scene_with_ground_truth(tmp_path):
     qs = store.queries()
     assert any(q["type"] == "room" for q in qs) and all(q["targets"] for q in qs)
     assert store.meta["source"]["kind"] == "floor" and len(store.meta["source"]["rooms"]) == 2
+    # rooms.json names each room's box; every room's parts lie in its own box (room-scoped instructions).
+    from ovaf_app.scene.rooms import read_rooms
+
+    boxes = {r.name: r for r in read_rooms(out)}
+    assert set(boxes) == {r["name"] for r in labels["rooms"]}
+    xyz = store.cloud().xyz
+    for pid in np.unique(ids[ids >= 0]):
+        room = boxes[labels["parts"][pid]["room"]]
+        assert room.contains(xyz[ids == pid]).mean() > 0.99, labels["parts"][pid]

@@ -42,6 +42,8 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .regions import find_regions
+from ..scene.rooms import Room, read_rooms
+from .rooms import room_scope
 from .result import QueryResult
 from .config import MIN_REGION_CELL_M, QueryConfig
 from .threshold import select
@@ -177,6 +179,8 @@ class QueryEngine:
         self.radius = max(3.0 * store.voxel, 0.015)  # a grasp target's neighbourhood
         self.region_cell = max(float(config.region_cell_voxels) * store.voxel, MIN_REGION_CELL_M)
         self.max_regions = int(config.max_regions)
+        self.rooms = read_rooms(store.path)  # named boxes: "... in the kitchen" is answered inside it
+        self._room_index: dict[str, np.ndarray] = {}
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = Knowledge.load()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
@@ -273,13 +277,21 @@ class QueryEngine:
         if threshold is not None and not np.isfinite(threshold):
             raise OvafError(f"threshold must be a finite number, got {threshold}")
         texts = validate_texts(texts)
-        all_scores, heads, shared_ms = self.scores(texts)
+        scoped = [room_scope(t, self.rooms) for t in texts]
+        all_scores, heads, shared_ms = self.scores([t for t, _ in scoped])
         xyz, normals = self.cloud.xyz, self.cloud.normals
         results = []
         for j, text in enumerate(texts):
             t0 = time.perf_counter()
             s = np.ascontiguousarray(all_scores[:, j]) if all_scores.shape[1] > 1 else all_scores[:, 0]
-            sel = select(s, threshold=threshold, top_k=top_k, cfg=self.threshold_config)
+            room = scoped[j][1]
+            if room is None:
+                sel = select(s, threshold=threshold, top_k=top_k, cfg=self.threshold_config)
+            else:  # the selection among the room's points, by the room's own histogram
+                inside = self._room_points(room)
+                sel = select(np.ascontiguousarray(s[inside]), threshold=threshold, top_k=top_k,
+                             cfg=self.threshold_config)
+                sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
             regions = find_regions(xyz, s, sel.indices, sel.threshold, radius=self.region_cell,
                                    max_regions=self.max_regions)
@@ -295,8 +307,15 @@ class QueryEngine:
             timing["total"] = sum(timing.values())
             results.append(QueryResult(query=text, scores=s, threshold=float(sel.threshold), selected=sel.indices,
                                        regions=regions, mode=sel.mode, timing_ms=timing,
-                                       head_scores={h: v[:, j] for h, v in heads.items()}))
+                                       head_scores={h: v[:, j] for h, v in heads.items()},
+                                       room=None if room is None else room.name))
         return results
+
+    def _room_points(self, room: Room) -> np.ndarray:
+        """Indices (ascending) of the cloud points inside `room`'s box, computed once per room."""
+        if room.name not in self._room_index:
+            self._room_index[room.name] = np.flatnonzero(room.contains(self.cloud.xyz)).astype(np.int64)
+        return self._room_index[room.name]
 
     def warm_up(self) -> None:
         """Pay first-call costs now: text models an embedding cache let load lazily, kernels, buffers."""

@@ -55,6 +55,7 @@ class QueryResult:
     mode: str = "auto"            # "auto" (histogram peak), "manual", "top-k", "fallback"
     timing_ms: dict[str, float] = field(default_factory=dict)
     head_scores: dict[str, np.ndarray] = field(default_factory=dict)  # per-head cosine, for inspection
+    room: str | None = None       # the room the instruction named (query/rooms.py); selection made inside it
 
     @property
     def targets(self) -> list[GraspTarget]:

@@ -26,6 +26,7 @@ import numpy as np
 from ...errors import OvafError
 from ..fusion import FusionConfig
 from ..model import Scene
+from ..rooms import ROOMS_FILE
 from .camera import camera_path, intrinsics
 from .capture import fuse_capture, render_frames
 from .objects import SceneObject, mat
@@ -36,7 +37,7 @@ from .parts import box_between
 from .queries import build_queries
 
 FAMILIES = tuple(k for k in ("kitchen", "lab", "home") if k in KINDS)
-FLOOR_VERSION = 1
+FLOOR_VERSION = 2  # 2: rooms.json (query/rooms.py)
 FRAMES_PER_ROOM = 48
 CORRIDOR_D, CORRIDOR_H, GAP = 1.8, 2.6, 0.25
 DOOR_W, DOOR_H = 1.0, 2.1
@@ -209,6 +210,8 @@ def generate_floor(out: str | Path, rooms: int = 2, seed: int = 0, fusion: Fusio
                         "world": {"units": "m", "up": [0, 0, 1]}, "rooms": records},
         "part_ids.npy": part_ids,
         "queries.json": floor_queries(parts, objects_meta, records, room_of, seed),
+        ROOMS_FILE: {"rooms": [{"name": r["name"], "lo": [float(v) for v in r["offset"]],
+                                "hi": [float(o + d) for o, d in zip(r["offset"], r["size"])]} for r in records]},
     })
     source = {"format": "synthetic", "kind": "floor", "seed": int(seed), "rooms": records,
               "generator_version": FLOOR_VERSION, "frames": n, "width": width, "height": height,
