@@ -7,7 +7,7 @@ import pytest
 from ovaf_app.gui import model as gui_model
 from ovaf_app.query.result import QueryResult
 from ovaf_app.render.colors import point_colors
-from ovaf_app.render.geometry import level_of_detail
+from ovaf_app.render.geometry import level_of_detail, missing_from
 
 
 def test_level_of_detail_keeps_at_most_the_limit_evenly_and_the_same_each_time():
@@ -22,6 +22,17 @@ def test_level_of_detail_keeps_at_most_the_limit_evenly_and_the_same_each_time()
     assert counts.min() > 0.9 * len(idx) / 10, counts
     # A stride in the stored order would alias with a periodic layout; a random keep does not.
     assert len(np.unique(np.diff(idx))) > 5
+
+
+def test_the_overlay_holds_the_selected_points_the_subset_lacks():
+    n = 10_000
+    lod = level_of_detail(n, 2000)
+    sel = np.arange(0, n, 7)
+    add = missing_from(lod, sel, max_points=n)
+    assert not np.isin(add, lod).any() and np.array_equal(np.union1d(add, np.intersect1d(sel, lod)), sel)
+    assert len(missing_from(lod, sel, max_points=100)) <= 100          # a huge selection is thinned too
+    assert np.array_equal(missing_from(np.zeros(0, np.int64), sel, n), sel)
+    assert len(missing_from(lod, lod, n)) == 0
 
 
 @pytest.mark.parametrize("mode,threshold", [("highlight", None), ("highlight", 0.3), ("rgb", None)])

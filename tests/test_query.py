@@ -198,6 +198,24 @@ def test_touching_instances_part_at_the_region_cell_and_the_engine_uses_its_conf
         QueryConfig(region_cell_voxels=0)
 
 
+def test_instructions_answered_in_chunks_match_one_batch(engine, monkeypatch):
+    from ovaf_app.query import engine as engine_mod
+
+    texts = ["open the fridge", "pull the drawer handle", "open the door", "press the button", "pick up the mug",
+             "open the cabinet", "turn the knob"]
+    whole = engine.run(texts)
+    monkeypatch.setattr(engine_mod, "RUN_CHUNK", 3)  # chunks of 3 and 4 (a tail of one joins the chunk before)
+    parts = engine.run(texts, keep_heads=False)
+    assert [r.query for r in parts] == texts
+    for a, b in zip(whole, parts):
+        # GEMMs of other widths may round the last bit differently (a half-precision cache's do not: DECISIONS)
+        np.testing.assert_allclose(a.scores, b.scores, atol=1e-6)
+        assert abs(a.threshold - b.threshold) < 1e-5
+        differ = np.setxor1d(a.selected, b.selected)
+        assert (np.abs(a.scores[differ] - a.threshold) < 1e-5).all()  # only points on the threshold may differ
+        assert a.head_scores and not b.head_scores  # keep_heads=False leaves the per-head cosines out
+
+
 def test_grasp_target_approach_opposes_normal_and_quaternion_matches_pose(oracle):
     # A thin vertical bar (a handle) on the plane y = 0, seen from -y: normals are -y.
     ys = np.zeros(60)

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     from ..query.engine import QueryEngine
 
     engine = QueryEngine(store, Path(args.field), query_config_for(args.field, args.config))
-    results = engine.run([q["text"] for q in queries], threshold=args.threshold, top_k=args.top_k)
+    results = engine.run([q["text"] for q in queries], threshold=args.threshold, top_k=args.top_k, keep_heads=False)
     if args.scenefun3d_submission:
         from ..eval.scenefun3d import write_submission
 

@@ -137,7 +137,7 @@ def ensure_field(store: SceneStore, labels, path: Path, variant: str, preset: st
 def evaluate_engine(engine, store: SceneStore, queries: list[dict]) -> tuple[dict[str, Any], list]:
     from .scenefun3d import scene_ap
 
-    results = engine.run([q["text"] for q in queries])
+    results = engine.run([q["text"] for q in queries], keep_heads=False)
     metrics = evaluate(store, results, queries)
     metrics.update(scene_ap(store, results, queries))  # AP / AP50 / AP25 as the SceneFun3D benchmark scores them
     return metrics, results

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import OvafError
 from ..render import views
 from ..render.colors import HIGHLIGHT_RGB, point_colors, selected_indices
-from ..render.geometry import level_of_detail, target_meshes
+from ..render.geometry import missing_from, target_meshes
 from ..render.layout import region_label
 from .automation import Automation, Harness
 from .exports import Exports
@@ -105,11 +105,7 @@ class Controller(Exports):
         res = ans.result if ans else None
         overlay = None
         if lod is not None and res is not None and mode == "highlight":  # the highlight at full resolution
-            sel = selected_indices(res, self._threshold())
-            drawn = lod[np.minimum(np.searchsorted(lod, sel), len(lod) - 1)] == sel  # lod is sorted
-            sel = sel[~drawn]
-            thin = level_of_detail(len(sel), self.settings.display_points)
-            sel = sel if thin is None else sel[thin]
+            sel = missing_from(lod, selected_indices(res, self._threshold()), self.settings.display_points)
             overlay = (cloud.xyz[sel], np.broadcast_to(HIGHLIGHT_RGB, (len(sel), 3)))
         self.cloud_view.set_colours(point_colors(cloud.rgb, res, mode, self._threshold(), indices=lod), overlay)
 

@@ -51,6 +51,7 @@ from .threshold import select
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
 KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM beyond (DECISIONS.md)
+RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM may round last bits otherwise)
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
@@ -268,8 +269,11 @@ class QueryEngine:
 
     # --- public --------------------------------------------------------------------------------
     def run(self, texts: Sequence[str], threshold: float | None = None, top_k: int | None = None,
-            targets: bool = True) -> list[QueryResult]:
-        """Answer each instruction: scores, selection, regions (best first) and a grasp target per region."""
+            targets: bool = True, keep_heads: bool = True) -> list[QueryResult]:
+        """Answer each instruction: scores, selection, regions (best first) and a grasp target per region.
+        Instructions are scored RUN_CHUNK at a time (the (N, m) score arrays stay bounded); `keep_heads`: each
+        result keeps its per-head cosines (two more (N,) arrays each; an evaluation of many instructions on a
+        big scene leaves them out)."""
         if threshold is not None and top_k is not None:
             raise OvafError("give either a threshold or top-k, not both")
         if top_k is not None and int(top_k) < 1:
@@ -277,6 +281,16 @@ class QueryEngine:
         if threshold is not None and not np.isfinite(threshold):
             raise OvafError(f"threshold must be a finite number, got {threshold}")
         texts = validate_texts(texts)
+        starts = list(range(0, len(texts), RUN_CHUNK))
+        if len(starts) > 1 and len(texts) - starts[-1] <= 2:
+            starts.pop()  # one or two instructions take the mat-vec path: a short tail joins the chunk before
+        results: list[QueryResult] = []
+        for a, b in zip(starts, starts[1:] + [len(texts)]):
+            results += self._answer(texts[a:b], threshold, top_k, targets, keep_heads)
+        return results
+
+    def _answer(self, texts: list[str], threshold: float | None, top_k: int | None, targets: bool,
+                keep_heads: bool) -> list[QueryResult]:
         scoped = [room_scope(t, self.rooms) for t in texts]
         all_scores, heads, shared_ms = self.scores([t for t, _ in scoped])
         xyz, normals = self.cloud.xyz, self.cloud.normals
@@ -307,7 +321,7 @@ class QueryEngine:
             timing["total"] = sum(timing.values())
             results.append(QueryResult(query=text, scores=s, threshold=float(sel.threshold), selected=sel.indices,
                                        regions=regions, mode=sel.mode, timing_ms=timing,
-                                       head_scores={h: v[:, j] for h, v in heads.items()},
+                                       head_scores={h: v[:, j] for h, v in heads.items()} if keep_heads else {},
                                        room=None if room is None else room.name))
         return results
 

@@ -34,6 +34,18 @@ def level_of_detail(n: int, max_points: int, seed: int = 0) -> np.ndarray | None
     return keep[:max_points].astype(np.int64)
 
 
+def missing_from(subset: np.ndarray, points: np.ndarray, max_points: int) -> np.ndarray:
+    """The indices of `points` (ascending) that the sorted `subset` lacks, at most `max_points` of them (a
+    level_of_detail of them beyond that): what a highlight overlay adds to a cloud drawn at a level of detail."""
+    points = np.asarray(points, np.int64)
+    if len(subset) == 0:
+        lacking = points
+    else:
+        lacking = points[subset[np.minimum(np.searchsorted(subset, points), len(subset) - 1)] != points]
+    thin = level_of_detail(len(lacking), max_points)
+    return lacking if thin is None else lacking[thin]
+
+
 def glyph_length(result: QueryResult) -> float:
     """Arrow/frame size from the regions' sizes: visible next to the part, never dwarfing the scene."""
     sizes = [float(np.max(r.extent)) for r in result.regions if r.target is not None]
