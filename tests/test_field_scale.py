@@ -38,17 +38,17 @@ def test_a_trained_field_records_the_capacity_it_was_built_with(tmp_path, scaled
     store = SceneStore(make_scene(tmp_path / "scene"))
     cfg = tmp_path / "field.toml"
     extent = 0.5 if scaled else 100.0  # a reference below the scene's extent scales it
-    cfg.write_text(f'preset = "tiny"\nscale_extent_m = {extent}\nscale_points = {1000 if scaled else 10**9}\n'
-                   "max_steps = 20\nmin_steps = 20\n")
+    cfg.write_text(f'preset = "tiny"\nscale_extent_m = {extent}\nscale_points = {5000 if scaled else 10**9}\n'
+                   "max_steps = 4\nmin_steps = 4\n")
     field = api.train(store, tmp_path / "f.ovaf", config=cfg)
     saved = read_field_meta(tmp_path / "f.ovaf")["config"]
     tiny = FieldConfig.from_preset("tiny")
     if scaled:
         assert saved["finest_resolution"] > tiny.finest_resolution and saved["log2_table"] > tiny.log2_table
-        assert saved["max_steps"] > 20
+        assert saved["max_steps"] > 4
     else:
         assert saved["finest_resolution"] == tiny.finest_resolution and saved["log2_table"] == tiny.log2_table
-        assert saved["max_steps"] == 20
+        assert saved["max_steps"] == 4
     from ovaf_app.field.io import load_field
 
     model, _ = load_field(tmp_path / "f.ovaf", store)  # the saved settings rebuild the model that was trained

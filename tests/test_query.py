@@ -179,7 +179,7 @@ def test_regions_split_separated_blobs_and_rank_by_score_mass():
 
 
 def test_touching_instances_part_at_the_region_cell_and_the_engine_uses_its_config(oracle):
-    """Two cupboard doors 2.5 cm apart: one region on a 3-voxel grid, two on the default 1.5-voxel grid."""
+    """Two cupboard doors 2.5 cm apart: one region on the default 3-voxel grid, two on a 1.5-voxel grid."""
     g = np.stack(np.meshgrid(np.arange(0, 0.4, 0.01), np.arange(0, 0.4, 0.01), indexing="ij"), -1).reshape(-1, 2)
     door = np.c_[g[:, 0], np.zeros(len(g)), g[:, 1]]
     xyz = np.concatenate([door, door + [0.39 + 0.025, 0, 0]]).astype(np.float32)
@@ -189,7 +189,7 @@ def test_touching_instances_part_at_the_region_cell_and_the_engine_uses_its_conf
     voxel = store.voxel
     xyz *= voxel / 0.01  # the same layout in the scene's voxels
     cells = {}
-    for cfg in (QueryConfig(region_cell_voxels=3.0), QueryConfig()):
+    for cfg in (QueryConfig(), QueryConfig(region_cell_voxels=1.5)):
         cell = QueryEngine.from_cache(store, cache, cfg).region_cell
         assert cell == pytest.approx(max(cfg.region_cell_voxels * voxel, 0.0075))
         cells[cfg.region_cell_voxels] = len(find_regions(xyz, scores, sel, 0.5, radius=cell))

@@ -55,15 +55,28 @@ def test_a_bad_rooms_file_is_refused_naming_it(tmp_path, doc, why):
     assert read_rooms(tmp_path / "none") == []
 
 
-def test_an_instruction_naming_a_room_is_answered_inside_it(tmp_path):
-    """A real scene and oracle field: the same instruction over the whole scene and inside one room's box."""
+@pytest.fixture(scope="module")
+def oracle(tmp_path_factory):
+    """A real scene, its oracle feature cache and a field file with the cache beside it."""
     from ovaf_app.eval.oracle import make_scene, oracle_cache
+    from ovaf_app.field.features import features_path_for
+    from ovaf_app.field.io import save_header_only_field
     from ovaf_app.perception.text import TextEncoder
-    from ovaf_app.query.engine import QueryEngine
     from ovaf_app.scene.store import SceneStore
 
-    store = SceneStore(make_scene(tmp_path / "scene"))
+    d = tmp_path_factory.mktemp("rooms")
+    store = SceneStore(make_scene(d / "scene"))
     cache = oracle_cache(store, TextEncoder.load(None), noise=0.03)
+    field = save_header_only_field(d / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
+    cache.save(features_path_for(field))
+    return store, cache, field
+
+
+def test_an_instruction_naming_a_room_is_answered_inside_it(oracle):
+    """The same instruction over the whole scene and inside one room's box."""
+    from ovaf_app.query.engine import QueryEngine
+
+    store, cache, _ = oracle
     text = "open the fridge"
     whole = QueryEngine.from_cache(store, cache).run([text])[0]
     assert len(whole.selected) and whole.room is None
@@ -74,8 +87,12 @@ def test_an_instruction_naming_a_room_is_answered_inside_it(tmp_path):
                         "hi": [centre + 1.0, float(hi[1]), float(hi[2])]},
                        {"name": "far side", "lo": [centre + 1.5, float(lo[1]), float(lo[2])],
                         "hi": [float(hi[0]) + 1, float(hi[1]), float(hi[2])]}]}
-    (store.path / ROOMS_FILE).write_text(json.dumps(rooms))
-    eng = QueryEngine.from_cache(store, cache)
+    path = store.path / ROOMS_FILE
+    path.write_text(json.dumps(rooms))
+    try:
+        eng = QueryEngine.from_cache(store, cache)
+    finally:
+        path.unlink()
     same, far = eng.run([f"{text} in the pantry", f"{text} in the far side"])
     assert same.room == "pantry" and far.room == "far side" and same.query == f"{text} in the pantry"
     np.testing.assert_array_equal(same.scores, whole.scores)  # scored without the room phrase
@@ -86,18 +103,14 @@ def test_an_instruction_naming_a_room_is_answered_inside_it(tmp_path):
     assert not np.isin(far.selected, whole.selected).all()  # not the whole scene's answer
 
 
-def test_a_bad_rooms_file_is_one_line_exit_2_for_query(tmp_path):
-    from ovaf_app.eval.oracle import make_scene, oracle_cache
-    from ovaf_app.field.features import features_path_for
-    from ovaf_app.field.io import save_header_only_field
-    from ovaf_app.perception.text import TextEncoder
-    from ovaf_app.scene.store import SceneStore
-
-    store = SceneStore(make_scene(tmp_path / "scene"))
-    field = save_header_only_field(tmp_path / "oracle.ovaf", {"scene_fingerprint": store.fingerprint})
-    oracle_cache(store, TextEncoder.load(None), noise=0.03).save(features_path_for(field))
-    (store.path / ROOMS_FILE).write_text("{not json")
-    proc = subprocess.run([sys.executable, str(ROOT / "app.py"), "query", str(store.path), "--field", str(field),
-                           "--text", "open the fridge in the pantry"], capture_output=True, text=True, timeout=120)
+def test_a_bad_rooms_file_is_one_line_exit_2_for_query(oracle):
+    store, _, field = oracle
+    path = store.path / ROOMS_FILE
+    path.write_text("{not json")
+    try:
+        proc = subprocess.run([sys.executable, str(ROOT / "app.py"), "query", str(store.path), "--field", str(field),
+                               "--text", "open the fridge in the pantry"], capture_output=True, text=True, timeout=120)
+    finally:
+        path.unlink()
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and ROOMS_FILE in lines[0], proc.stderr

@@ -28,10 +28,11 @@ class QueryConfig:
     """Share of the labels' own per-point embeddings in each head's score, in 0..1 (0 = the field alone)."""
     max_regions: int = 10
     """Regions (each with a grasp target) kept per query, best first."""
-    region_cell_voxels: float = 1.5
+    region_cell_voxels: float = 3.0
     """Cell of the grid that parts the selection into regions, in scene voxels (at least MIN_REGION_CELL_M):
     selected points in the same or touching cells form one region, so smaller cells part touching instances
-    (two doors of a cupboard) and larger ones bridge holes in a part."""
+    (two doors of a cupboard) and larger ones bridge holes in a part and gaps in a speckled selection (a cell
+    below the selection's spacing breaks one part into many regions)."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
