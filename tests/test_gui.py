@@ -191,6 +191,7 @@ def test_gui_draws_a_big_cloud_at_a_level_of_detail_and_its_highlight_whole(orac
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
                         "--targets", "none", "--no-inset", "--display-points", str(limit))
     assert rep["points"] == n and 0.9 * limit <= rep["displayed_points"] <= limit < n
+    assert rep["first_frame_s"] is not None, rep["first_frame_check"]  # the drawn subset is seen on screen
     assert rep["highlighted"] == rep["selected"] > 0  # the subset's share of the selection and the overlay's
     sel = oracle_scene.cloud().xyz[_selected(trained_field, oracle_scene, rep)]
     px, (x0, y0, w, h) = _project(rep["screenshot_camera"], sel)

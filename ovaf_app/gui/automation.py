@@ -96,8 +96,11 @@ class Harness:
         self._scene_gen += 1
         self._scene_shown = False
         gen, cloud = self._scene_gen, ctl.model.store.cloud()
+        drawn = ctl.cloud_view.lod  # the points drawn (a level of detail), None: all of them
+        n = len(cloud) if drawn is None else len(drawn)
         rng = np.random.default_rng(0)
-        idx = np.unique(rng.integers(0, len(cloud), min(len(cloud), screen.SAMPLE_POINTS)))
+        idx = np.unique(rng.integers(0, n, min(n, screen.SAMPLE_POINTS)))
+        idx = idx if drawn is None else np.asarray(drawn)[idx]
         probe = (screen.screen_samples(ctl.view.window, ctl.view.widget3d, cloud.xyz[idx], screen.SCENE_BOX,
                                        screen.SCENE_PIXELS) if screen.grab_available() else None)
         if probe is None:
