@@ -128,3 +128,43 @@ def test_mapped_cache_with_a_nan_is_refused_before_its_prepared_file_is_built(sc
     with pytest.raises(InputError, match="non-finite"):
         QueryEngine(store, bad, mmap=True)
     assert not prepared.prepared_path_for(features_path_for(bad)).exists()
+
+
+def _resident_kb(path) -> int:
+    """Resident kB of this process's mappings of `path` (/proc/self/smaps)."""
+    total, inside = 0, False
+    with open("/proc/self/smaps") as fh:
+        for line in fh:
+            f = line.split()
+            if "-" in f[0] and len(f) >= 5 and f[0].count("-") == 1 and not f[0].endswith(":"):
+                inside = len(f) >= 6 and f[5] == str(path)
+            elif inside and f[0] == "Rss:":
+                total += int(f[1])
+    return total
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux /proc")
+def test_streamed_scan_answers_the_same_and_leaves_the_file_unmapped(scene_field, monkeypatch):
+    """A mapped cache is scored block by block, each block's pages dropped once read: the same scores as one
+    pass, and afterwards the process holds (almost) none of the file; without the release it holds it all."""
+    from ovaf_app.query import engine as engine_mod
+
+    store, field = scene_field
+    ppath = prepared.prepared_path_for(features_path_for(field))
+    monkeypatch.setattr(engine_mod, "F32_COPY_BYTES", 0)  # no float32 copies: score the mapped pages
+    texts = TEXTS + ["sit on the chair"]  # two go through the mat-vec, three through the GEMM
+    monkeypatch.setattr(engine_mod, "STREAM_ROWS", 4096)
+    streamed = QueryEngine(store, field, mmap=True)
+    assert streamed._stream
+    got = [streamed.run(texts[:2]), streamed.run(texts)]
+    after = _resident_kb(ppath)
+    monkeypatch.setattr(engine_mod, "STREAM_ROWS", 1 << 30)  # one block
+    monkeypatch.setattr(engine_mod, "release_pages", lambda t: None)
+    whole = QueryEngine(store, field, mmap=True)
+    want = [whole.run(texts[:2]), whole.run(texts)]
+    held = _resident_kb(ppath) - after  # this engine's mapping, read in full and kept
+    for a, b in zip(sum(got, []), sum(want, [])):
+        assert np.array_equal(a.scores, b.scores) and np.array_equal(a.selected, b.selected)
+    size_kb = ppath.stat().st_size // 1024
+    assert held > 0.8 * size_kb, (held, size_kb)
+    assert after < 0.1 * size_kb, (after, size_kb)

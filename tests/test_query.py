@@ -179,23 +179,49 @@ def test_regions_split_separated_blobs_and_rank_by_score_mass():
 
 
 def test_touching_instances_part_at_the_region_cell_and_the_engine_uses_its_config(oracle):
-    """Two cupboard doors 2.5 cm apart: one region on the default 3-voxel grid, two on a 1.5-voxel grid."""
+    """Two cupboard doors 3.5 cm apart: one region on the 3-voxel grid alone, two with the 1.5-voxel parting
+    (the default); a speckled selection (every other point each way, 2 voxels apart) stays one region."""
     g = np.stack(np.meshgrid(np.arange(0, 0.4, 0.01), np.arange(0, 0.4, 0.01), indexing="ij"), -1).reshape(-1, 2)
-    door = np.c_[g[:, 0], np.zeros(len(g)), g[:, 1]]
-    xyz = np.concatenate([door, door + [0.39 + 0.025, 0, 0]]).astype(np.float32)
+    door = np.c_[g[:, 0] + 0.004, np.zeros(len(g)), g[:, 1]]  # off the cells' edges: no rounding decides
+    xyz = np.concatenate([door, door + [0.39 + 0.035, 0, 0]]).astype(np.float32)
     scores = np.full(len(xyz), 0.8, np.float32)
-    sel = np.arange(len(xyz))
     store, cache, _ = oracle
     voxel = store.voxel
     xyz *= voxel / 0.01  # the same layout in the scene's voxels
-    cells = {}
-    for cfg in (QueryConfig(), QueryConfig(region_cell_voxels=1.5)):
-        cell = QueryEngine.from_cache(store, cache, cfg).region_cell
-        assert cell == pytest.approx(max(cfg.region_cell_voxels * voxel, 0.0075))
-        cells[cfg.region_cell_voxels] = len(find_regions(xyz, scores, sel, 0.5, radius=cell))
-    assert cells == {3.0: 1, 1.5: 2}
+    even = (np.round(xyz[:, 0] / voxel) % 2 == 0) & (np.round(xyz[:, 2] / voxel) % 2 == 0)
+    speckle = np.flatnonzero(even[:len(door)])  # one door, every other point each way
+    counts = {}
+    for cfg in (QueryConfig(), QueryConfig(region_split_voxels=0), QueryConfig(region_cell_voxels=1.5)):
+        eng = QueryEngine.from_cache(store, cache, cfg)
+        assert eng.region_cell == pytest.approx(max(cfg.region_cell_voxels * voxel, 0.0075))
+        n = [len(find_regions(xyz, scores, sel, 0.5, radius=eng.region_cell, split_radius=eng.region_split))
+             for sel in (np.arange(len(xyz)), speckle)]
+        counts[(cfg.region_cell_voxels, cfg.region_split_voxels)] = n
+    assert counts[(3.0, 1.5)] == [2, 1]  # the default: doors parted, speckle whole
+    assert counts[(3.0, 0.0)] == [1, 1]  # no parting: one region over both doors
+    assert counts[(1.5, 1.5)][0] == 2
     with pytest.raises(OvafError, match="region_cell_voxels"):
         QueryConfig(region_cell_voxels=0)
+    with pytest.raises(OvafError, match="region_split_voxels"):
+        QueryConfig(region_split_voxels=-1)
+
+
+def test_parting_needs_pieces_that_are_instances():
+    from ovaf_app.query.regions import split_labels
+
+    coarse = np.zeros(100, np.int64)
+    halves = np.r_[np.zeros(50), np.ones(50)].astype(np.int64)
+    assert len(np.unique(split_labels(coarse, halves))) == 2
+    crumbs = np.arange(100) // 4  # 25 pieces of 4 points: speckle
+    assert len(np.unique(split_labels(coarse, crumbs))) == 1
+    mostly = np.r_[np.zeros(45), np.ones(40), 2 + np.arange(15)].astype(np.int64)  # 85 % in two instances
+    assert len(np.unique(split_labels(coarse, mostly))) == 17
+    little = np.r_[np.zeros(45), np.ones(30), 2 + np.arange(25)].astype(np.int64)  # 75 %: below SPLIT_COVER
+    assert len(np.unique(split_labels(coarse, little))) == 1
+    two = np.r_[coarse, np.ones(100, np.int64)]  # components are parted on their own
+    lab = split_labels(two, np.r_[halves, crumbs + 2])
+    assert len(np.unique(lab[:100])) == 2 and len(np.unique(lab[100:])) == 1
+    assert not set(lab[:100]) & set(lab[100:])
 
 
 def test_instructions_answered_in_chunks_match_one_batch(engine, monkeypatch):

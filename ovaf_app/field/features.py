@@ -15,8 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import ctypes
+import functools
 import json
+import mmap
 import struct
+import sys
 import numpy as np
 import torch
 
@@ -83,6 +87,7 @@ class HeadFeatures:
 class FeatureCache:
     heads: dict[str, HeadFeatures]
     meta: dict[str, Any] = field(default_factory=dict)  # scene_fingerprint, text_encoder, visual_encoder, dims
+    mapped: bool = False  # the coefficients are mapped from a file: a scan may drop its pages (release_pages)
 
     @property
     def num_points(self) -> int:
@@ -129,8 +134,8 @@ class FeatureCache:
                     raise InputError(path, f"not a valid feature cache (head {h!r} lacks basis or coef)")
                 heads[h] = HeadFeatures(torch.from_numpy(np.array(arrays[f"{h}.basis"], np.float32)),
                                         torch.from_numpy(arrays[f"{h}.coef"]))
-            _check_heads(Path(path), heads, check_values)
-            return FeatureCache(heads, json.loads(meta.get("ovaf_meta", "{}")))
+            _check_heads(Path(path), heads, check_values, release=True)
+            return FeatureCache(heads, json.loads(meta.get("ovaf_meta", "{}")), mapped=True)
         return FeatureCache._read(path, tensors=True)
 
     @staticmethod
@@ -159,11 +164,12 @@ class FeatureCache:
 
 def check_finite(p: Path, cache: "FeatureCache") -> None:
     """InputError naming `p` when any basis or coefficient of `cache` is NaN or infinite."""
-    _check_heads(p, cache.heads)
+    _check_heads(p, cache.heads, release=cache.mapped)
 
 
-def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True) -> None:
-    """Shapes that fit together and (`values`) finite values only (NaN scores would select nothing, silently)."""
+def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True, release: bool = False) -> None:
+    """Shapes that fit together and (`values`) finite values only (NaN scores would select nothing, silently);
+    `release`: the coefficients are file-mapped and the check drops the pages it has read (release_pages)."""
     if not heads:
         raise InputError(p, "feature cache holds no heads")
     rows = {hf.coef.shape[0] if hf.coef.ndim == 2 else -1 for hf in heads.values()}
@@ -175,7 +181,7 @@ def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True) -
             raise InputError(p, "feature cache heads have different numbers of points")
         if values and not all_finite(hf.basis):
             raise InputError(p, f"feature cache head {h!r}: basis has non-finite values (NaN or inf)")
-        if values and not all_finite(hf.coef):
+        if values and not all_finite(hf.coef, release=release):
             raise InputError(p, f"feature cache head {h!r}: coefficients have non-finite values (NaN or inf); "
                                 "retrain the field")
 
@@ -183,18 +189,55 @@ def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True) -
 FINITE_CHUNK = 1 << 22  # all_finite sums this many elements at a time (a cast temporary of at most 32 MB)
 
 
-def all_finite(x: torch.Tensor) -> bool:
+def all_finite(x: torch.Tensor, release: bool = False) -> bool:
     """Whether every value is finite, in one read of `x` and no temporary of its size: the sum in a wider type
     (float32 for float16, float64 otherwise) is finite exactly when every term is, as no sum of fewer than 5e33
-    finite float16 terms overflows float32 (65504 * 5e33 < 3.4e38), nor of 5e269 float32 terms float64."""
+    finite float16 terms overflows float32 (65504 * 5e33 < 3.4e38), nor of 5e269 float32 terms float64.
+    `release`: `x` is contiguous and file-mapped, and each chunk's pages are dropped once summed."""
     if x.numel() == 0:
         return True
     wide = torch.float32 if x.dtype == torch.float16 else torch.float64
     flat = x.reshape(-1)
     total = torch.zeros((), dtype=wide)
     for start in range(0, flat.numel(), FINITE_CHUNK):  # torch.sum(dtype=) casts its whole input first
-        total += torch.sum(flat[start:start + FINITE_CHUNK], dtype=wide)
+        chunk = flat[start:start + FINITE_CHUNK]
+        total += torch.sum(chunk, dtype=wide)
+        if release:
+            release_pages(chunk)
     return bool(torch.isfinite(total))
+
+
+MADV_DONTNEED = 4  # Linux <sys/mman.h>
+
+
+@functools.lru_cache(maxsize=1)
+def _madvise() -> Callable[[int, int, int], int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int], ctypes.c_int
+    return fn
+
+
+def release_pages(x: torch.Tensor) -> None:
+    """Drop the whole pages inside contiguous `x`'s bytes from this process's resident set (MADV_DONTNEED).
+
+    Only for tensors mapped from a file and never written (a FeatureCache with `mapped`): the data stays in the
+    file (and in the page cache while memory allows) and a later read maps it again. On anonymous memory this
+    would zero the pages, so nothing else may call it. Pages that `x` shares with neighbouring data are kept; a
+    no-op off Linux or where madvise is unavailable."""
+    fn = _madvise()
+    if fn is None or x.numel() == 0:
+        return
+    page = mmap.PAGESIZE
+    start = x.data_ptr()
+    end = start + x.numel() * x.element_size()
+    lo, hi = -(-start // page) * page, end // page * page
+    if hi > lo:
+        fn(lo, hi - lo, MADV_DONTNEED)  # advice only: a failure leaves the pages resident, nothing else
 
 
 _DTYPES = {"F16": np.float16, "F32": np.float32, "F64": np.float64, "I32": np.int32, "I64": np.int64,

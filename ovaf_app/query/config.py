@@ -30,9 +30,12 @@ class QueryConfig:
     """Regions (each with a grasp target) kept per query, best first."""
     region_cell_voxels: float = 3.0
     """Cell of the grid that parts the selection into regions, in scene voxels (at least MIN_REGION_CELL_M):
-    selected points in the same or touching cells form one region, so smaller cells part touching instances
-    (two doors of a cupboard) and larger ones bridge holes in a part and gaps in a speckled selection (a cell
-    below the selection's spacing breaks one part into many regions)."""
+    selected points in the same or touching cells form one region, so larger cells bridge holes in a part and
+    gaps in a speckled selection (a cell below the selection's spacing breaks one part into many regions);
+    region_split_voxels parts touching instances inside them."""
+    region_split_voxels: float = 1.5
+    """Finer cell, in scene voxels (at least MIN_REGION_CELL_M), whose grid parts a region into touching
+    instances when its pieces are instances, not speckle (query/regions.py); 0 disables the parting."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
@@ -45,6 +48,8 @@ class QueryConfig:
             raise OvafError("query config: head weights must be >= 0")
         if not float(self.region_cell_voxels) > 0:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
+        if not float(self.region_split_voxels) >= 0:
+            raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
         if int(self.max_regions) < 1:
             raise OvafError(f"query config: max_regions must be >= 1, got {self.max_regions}")
 

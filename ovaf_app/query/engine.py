@@ -32,7 +32,7 @@ import torch
 
 from ..errors import InputError, OvafError
 from .. import native
-from ..field.features import FeatureCache, HeadFeatures, check_finite, features_path_for
+from ..field.features import FeatureCache, HeadFeatures, check_finite, features_path_for, release_pages
 from ..field.io import check_compatible, read_field_meta
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..perception.knowledge import Knowledge
@@ -51,6 +51,7 @@ from .threshold import select
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
 KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM beyond (DECISIONS.md)
+STREAM_ROWS = 1 << 19      # rows of a mapped cache scored (and released) at a time: 32 MB at 32 columns
 RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM may round last bits otherwise)
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
@@ -179,6 +180,8 @@ class QueryEngine:
                                if "visual" in self.weights else None)
         self.radius = max(3.0 * store.voxel, 0.015)  # a grasp target's neighbourhood
         self.region_cell = max(float(config.region_cell_voxels) * store.voxel, MIN_REGION_CELL_M)
+        split = float(config.region_split_voxels) * store.voxel
+        self.region_split = max(split, MIN_REGION_CELL_M) if split > 0 else None
         self.max_regions = int(config.max_regions)
         self.rooms = read_rooms(store.path)  # named boxes: "... in the kitchen" is answered inside it
         self._room_index: dict[str, np.ndarray] = {}
@@ -194,6 +197,9 @@ class QueryEngine:
         self._coef_bytes = sum(hf.coef.numel() * hf.coef.element_size() for hf in cache.heads.values())
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
         self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
+        # A mapped cache is scored block by block, each block's pages dropped from the resident set once read:
+        # the page cache keeps the file while memory allows, the process holds one block (DECISIONS.md).
+        self._stream = cache.mapped and not small
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
         self._parts = vocab.part_names(cache.meta, self.knowledge)  # description -> part name
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
@@ -238,11 +244,22 @@ class QueryEngine:
         qk = hf.basis.T @ qt.T                   # (k, m)
         if head in self._column_weights:         # field and observation blocks: (1 - w) and w
             qk = qk * self._column_weights[head][:, None]
-        if self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
-            return self._kernels.half_matvec(hf.coef, qk.T.contiguous())
-        coef = self._coef_f32.get(head)
-        if coef is None:
-            coef, qk = hf.coef, qk.half()
+        kernel = self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES
+        coef = hf.coef if kernel else self._coef_f32.get(head, hf.coef)
+        if coef is not hf.coef or not self._stream:
+            return self._block_scores(coef, qk)
+        out = torch.empty((hf.coef.shape[0], qk.shape[1]), dtype=torch.float32)
+        for start in range(0, hf.coef.shape[0], STREAM_ROWS):  # a mapped cache: read a block, then let it go
+            block = hf.coef[start:start + STREAM_ROWS]
+            out[start:start + len(block)] = self._block_scores(block, qk)
+            release_pages(block)
+        return out
+
+    def _block_scores(self, coef: torch.Tensor, qk: torch.Tensor) -> torch.Tensor:
+        """(n, m) float32 products of (n, k) coefficient rows with the (k, m) projected queries."""
+        if coef.dtype == torch.float16 and self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
+            return self._kernels.half_matvec(coef, qk.T.contiguous())
+        qk = qk.to(coef.dtype)
         if qk.shape[1] == 1:
             return torch.mv(coef, qk[:, 0]).float()[:, None]
         return (coef @ qk).float()
@@ -308,7 +325,7 @@ class QueryEngine:
                 sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
             regions = find_regions(xyz, s, sel.indices, sel.threshold, radius=self.region_cell,
-                                   max_regions=self.max_regions)
+                                   max_regions=self.max_regions, split_radius=self.region_split)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -323,6 +340,9 @@ class QueryEngine:
                                        regions=regions, mode=sel.mode, timing_ms=timing,
                                        head_scores={h: v[:, j] for h, v in heads.items()} if keep_heads else {},
                                        room=None if room is None else room.name))
+        if self._stream:  # naming the regions read the selection's rows, scattered over the file: let them go
+            for hf in self.cache.heads.values():
+                release_pages(hf.coef)
         return results
 
     def _room_points(self, room: Room) -> np.ndarray:

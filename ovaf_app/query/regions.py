@@ -3,6 +3,10 @@
 Connectivity: two selected points are linked when they fall in the same or a neighbouring (26-connected)
 cell of a grid of size `radius`; components of that cell graph are the regions. Working on occupied cells
 (not point pairs) keeps it O(M log M) in the number of selected points M; only selected points are touched.
+With a `split_radius`, each component is parted into the components of that finer grid when the parting
+is into instances, not into speckle: at least two pieces, each holding SPLIT_SHARE of the component, together
+SPLIT_COVER of it (the hob's four zones, a cupboard's doors; a selection of every other point breaks into
+many small pieces and stays whole). Pieces of a parted component that are below the share stay pieces.
 Score mass of a region = sum over its points of (score - threshold) + a small floor, so larger and more
 confident regions rank first. Regions smaller than `min_points` are dropped (unless that drops all).
 """
@@ -17,6 +21,8 @@ from .result import Region
 _OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
                      if (dx, dy, dz) > (0, 0, 0)], np.int64)  # 13 half-neighbourhood offsets
 _SHIFT = 21
+SPLIT_SHARE = 0.1   # a piece that parts a component holds at least this share of its points
+SPLIT_COVER = 0.8   # ... and such pieces together hold at least this share
 _BIAS = 1 << (_SHIFT - 1)
 
 
@@ -50,15 +56,37 @@ def cluster_labels(xyz: np.ndarray, radius: float) -> np.ndarray:
     return cell_label[inv.reshape(-1)].astype(np.int64)
 
 
+def split_labels(coarse: np.ndarray, fine: np.ndarray, min_points: int = 5) -> np.ndarray:
+    """(M,) labels 0..R-1: each `coarse` component, or its pieces (its points' distinct `fine` labels) where
+    they part it into instances (module docstring: SPLIT_SHARE, SPLIT_COVER, pieces of `min_points` at least)."""
+    if coarse.size == 0:
+        return coarse
+    n_fine = int(fine.max()) + 1
+    pieces, piece, size = np.unique(coarse * n_fine + fine, return_inverse=True, return_counts=True)
+    piece = piece.reshape(-1)
+    owner = pieces // n_fine                       # each piece's coarse component
+    n_comp = np.bincount(coarse)
+    big = size >= np.maximum(min_points, SPLIT_SHARE * n_comp[owner])
+    n_big = np.bincount(owner, weights=big, minlength=len(n_comp))
+    cover = np.bincount(owner, weights=size * big, minlength=len(n_comp))
+    parted = (n_big >= 2) & (cover >= SPLIT_COVER * n_comp)
+    key = np.where(parted[coarse], len(n_comp) + piece, coarse)
+    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
 def find_regions(xyz: np.ndarray, scores: np.ndarray, selected: np.ndarray, threshold: float,
-                 radius: float = 0.03, min_points: int = 5, max_regions: int = 20) -> list[Region]:
-    """Connected regions of the selected points, best (largest score mass) first."""
+                 radius: float = 0.03, min_points: int = 5, max_regions: int = 20,
+                 split_radius: float | None = None) -> list[Region]:
+    """Connected regions of the selected points, best (largest score mass) first; `split_radius` (below
+    `radius`) parts touching instances (module docstring)."""
     selected = np.asarray(selected, np.int64)
     if selected.size == 0:
         return []
     pts = np.asarray(xyz[selected], np.float64)
     s = np.nan_to_num(np.asarray(scores[selected], np.float64), nan=threshold)
     lab = cluster_labels(pts, radius)
+    if split_radius is not None and split_radius < radius and lab.max() < len(lab) - 1:
+        lab = split_labels(lab, cluster_labels(pts, split_radius), min_points)
     n_lab = int(lab.max()) + 1
     mass = np.bincount(lab, weights=np.maximum(s - threshold, 0.0) + 1e-3, minlength=n_lab)
     size = np.bincount(lab, minlength=n_lab)
