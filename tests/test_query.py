@@ -546,3 +546,30 @@ def test_threshold_finds_a_tiny_part_in_a_large_cloud():
     sel = select(s)
     assert sel.mode == "auto" and 0.4 < sel.threshold < 0.66
     assert np.isin(np.arange(310_000, 310_030), sel.indices).all() and len(sel.indices) <= 40
+
+
+def test_parting_the_kept_components_gives_what_parting_every_one_gives():
+    """part_kept labels only the components the kept regions come from at the finer grid; the kept regions
+    (points and masses) are those of the reference that parts every component."""
+    from ovaf_app.query.regions import _kept, cluster_labels, part_kept, split_labels
+
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        blobs = []
+        for _ in range(25):  # patches of a 1 cm grid, some of them two touching instances 3 cm apart
+            n = int(rng.integers(4, 14))
+            g = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) * 0.01
+            p = np.c_[g, np.zeros(len(g))] + rng.uniform(0, 3, 3).round(2) + 0.004
+            if rng.random() < 0.5:
+                p = np.r_[p, p + [n * 0.01 + 0.025, 0, 0]]
+            blobs.append(p[rng.random(len(p)) < 0.8])  # with holes
+        pts = np.concatenate(blobs)
+        w = rng.random(len(pts)) + 1e-3
+        coarse = cluster_labels(pts, 0.03)
+        for max_regions in (1, 3, 10):
+            ref = split_labels(coarse, cluster_labels(pts, 0.015))
+            fast = part_kept(pts, coarse, w, 0.015, 5, max_regions)
+            a, ma, _ = _kept(ref, w, 5, max_regions)
+            b, mb, _ = _kept(fast, w, 5, max_regions)
+            assert np.allclose(ma[a], mb[b]), (trial, max_regions)
+            assert [sorted(np.flatnonzero(ref == i)) for i in a] == [sorted(np.flatnonzero(fast == i)) for i in b]

@@ -40,10 +40,14 @@ def cluster_labels(xyz: np.ndarray, radius: float) -> np.ndarray:
     keys = _pack(g)
     cells, first, inv = np.unique(keys, return_index=True, return_inverse=True)
     c = len(cells)
+    # Packing is linear while every coordinate stays inside its field (checked), so a neighbour's key is the
+    # cell's key plus the packed offset, and the shifted keys stay sorted (a faster search).
     cg = g[first]  # one grid coordinate per cell, in `cells` order
+    lo, hi = cg.min(axis=0), cg.max(axis=0)
+    linear = bool((lo - 1 > -_BIAS).all() and (hi + 1 < _BIAS).all())
     rows, cols = [], []
     for off in _OFFSETS:
-        nk = _pack(cg + off)
+        nk = cells + int(_pack(off[None])[0] - _pack(np.zeros((1, 3), np.int64))[0]) if linear else _pack(cg + off)
         pos = np.searchsorted(cells, nk)
         pos_c = np.minimum(pos, c - 1)
         hit = cells[pos_c] == nk
@@ -74,6 +78,40 @@ def split_labels(coarse: np.ndarray, fine: np.ndarray, min_points: int = 5) -> n
     return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
+def _kept(lab: np.ndarray, weights: np.ndarray, min_points: int, max_regions: int
+          ) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """(labels of the regions kept, best first; mass and size per label)."""
+    n_lab = int(lab.max()) + 1
+    mass = np.bincount(lab, weights=weights, minlength=n_lab)
+    size = np.bincount(lab, minlength=n_lab)
+    order = np.argsort(-mass, kind="stable")
+    keep = [int(i) for i in order if size[i] >= min_points] or [int(order[0])]
+    return keep[:max_regions], mass, size
+
+
+def part_kept(pts: np.ndarray, coarse: np.ndarray, weights: np.ndarray, split_radius: float, min_points: int,
+              max_regions: int) -> np.ndarray:
+    """split_labels(coarse, cluster_labels(pts, split_radius)) as far as the kept regions can tell: only the
+    components that the kept regions come from are labelled at the finer grid, repeated until every kept region
+    comes from one (a component ranked below the kept regions has pieces of no more mass, so they rank below
+    too). The same kept regions as parting every component, with the finer grid's work on a few of them."""
+    fine = np.zeros(len(coarse), np.int64)  # one piece per component until it is labelled
+    done = np.zeros(int(coarse.max()) + 1, bool)
+    lab = coarse
+    while True:
+        keep = _kept(lab, weights, min_points, max_regions)[0]
+        owner = np.zeros(int(lab.max()) + 1, np.int64)
+        owner[lab] = coarse
+        todo = np.unique(owner[keep])
+        todo = todo[~done[todo]]
+        if todo.size == 0:
+            return lab
+        inside = np.isin(coarse, todo)
+        fine[inside] = cluster_labels(pts[inside], split_radius)
+        done[todo] = True
+        lab = split_labels(coarse, fine, min_points)
+
+
 def find_regions(xyz: np.ndarray, scores: np.ndarray, selected: np.ndarray, threshold: float,
                  radius: float = 0.03, min_points: int = 5, max_regions: int = 20,
                  split_radius: float | None = None) -> list[Region]:
@@ -84,15 +122,11 @@ def find_regions(xyz: np.ndarray, scores: np.ndarray, selected: np.ndarray, thre
         return []
     pts = np.asarray(xyz[selected], np.float64)
     s = np.nan_to_num(np.asarray(scores[selected], np.float64), nan=threshold)
+    weights = np.maximum(s - threshold, 0.0) + 1e-3
     lab = cluster_labels(pts, radius)
     if split_radius is not None and split_radius < radius and lab.max() < len(lab) - 1:
-        lab = split_labels(lab, cluster_labels(pts, split_radius), min_points)
-    n_lab = int(lab.max()) + 1
-    mass = np.bincount(lab, weights=np.maximum(s - threshold, 0.0) + 1e-3, minlength=n_lab)
-    size = np.bincount(lab, minlength=n_lab)
-    order = np.argsort(-mass, kind="stable")
-    keep = [int(i) for i in order if size[i] >= min_points] or [int(order[0])]
-    keep = keep[:max_regions]
+        lab = part_kept(pts, lab, weights, split_radius, min_points, max_regions)
+    keep, mass, size = _kept(lab, weights, min_points, max_regions)
     # One stable sort groups the points by label, so each region is a slice (no per-region full scans).
     by_label = np.argsort(lab, kind="stable")
     starts = np.concatenate([[0], np.cumsum(size)])
