@@ -34,9 +34,13 @@ ifndef SEED
 SEED := $(shell od -An -N2 -tu2 /dev/urandom | tr -d ' ')
 endif
 
+# TEST_JOBS pytest-xdist workers, whole test files to each (module fixtures built once); each has its own Xvfb
+# screen (tests/conftest.py). TEST_JOBS=0 runs in this process.
+TEST_JOBS ?= 2
+
 test: setup
 	@echo "test order: --randomly-seed=$(SEED) (replay: make test SEED=$(SEED))"
-	$(XRUN) $(VPY) -m pytest -q -ra -p randomly --randomly-seed=$(SEED)
+	$(XRUN) $(VPY) -m pytest -q -ra -p randomly --randomly-seed=$(SEED) -n $(TEST_JOBS) --dist loadfile
 
 bench: setup
 	$(VPY) app.py bench --json $(OUT)/bench.json

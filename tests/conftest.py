@@ -10,8 +10,39 @@ os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 import atexit
 import shutil
+import subprocess
 import tempfile
+import time
 from pathlib import Path
+
+
+def _private_display() -> None:
+    """Under pytest-xdist (`make test` runs two workers) each worker gets its own virtual X server, so the GUI
+    tests of two workers never share a screen: their checks read the screen's pixels. Without Xvfb, or outside
+    xdist, the inherited DISPLAY (or none) stays."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw") or shutil.which("Xvfb") is None or os.environ.get("OVAF_TEST_XVFB") == worker:
+        return  # (conftest may be imported twice: as the plugin and by tests that import its helpers)
+    base = 200 + 20 * int(worker[2:] or 0)
+    for n in range(base, base + 20):
+        if Path(f"/tmp/.X{n}-lock").exists() or Path(f"/tmp/.X11-unix/X{n}").exists():
+            continue
+        proc = subprocess.Popen(["Xvfb", f":{n}", "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        for _ in range(200):  # up to 10 s for its socket
+            if Path(f"/tmp/.X11-unix/X{n}").exists() or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        if proc.poll() is None and Path(f"/tmp/.X11-unix/X{n}").exists():
+            os.environ["DISPLAY"] = f":{n}"
+            os.environ["OVAF_TEST_XVFB"] = worker
+            os.environ.pop("XAUTHORITY", None)  # the outer xvfb-run's cookie is not this server's
+            atexit.register(proc.terminate)
+            return
+        proc.kill()
+
+
+_private_display()
 
 # Every cache and home folder of a run lives in one temporary folder, never the user's ~/.cache/ovaf or the
 # checkout's sample_scenes/ and models/ (subprocesses inherit these). The compiled kernels' build cache

@@ -262,27 +262,19 @@ def test_gui_streams_each_answer_to_a_rerun_viewer(trained_kitchen, tmp_path):
     """`gui --rerun-connect ADDR` sends each answer, in the one entity tree, to a running viewer (Rerun's own
     server saving what it receives stands in for it); the window labels the answer with its part name."""
     pytest.importorskip("rerun")
-    import signal
-
     from ovaf_app import rerun_tree as tree
-    from test_handoff import _free_port, _rrd, _wait_listening
+    from test_handoff import _free_port, _rrd, _start_viewer, _stop_viewer, _wait_listening
 
     scene, field = trained_kitchen
     port, received = _free_port(), tmp_path / "viewer.rrd"
-    server = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(received)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = _start_viewer(port, received)
     text = "take out some food from the refrigerator"
     try:
         _wait_listening(port, server)
         rep, _ = _run_gui(tmp_path, scene, "--field", str(field), "--query", text,
                           "--rerun-connect", f"127.0.0.1:{port}")
     finally:
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=30)
+        _stop_viewer(server)
     assert "refrigerator" in rep["regions"][0]["part"] and rep["labels"][0].startswith("#1 ")
     got = _rrd(received)
     slug = tree.query_slug(text, 0)

@@ -2,7 +2,12 @@
 format's own library."""
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -177,6 +182,27 @@ def _rrd(path: Path, blueprint: bool = False) -> dict[str, dict[str, list]]:
     return out
 
 
+def _start_viewer(port: int, save: Path) -> subprocess.Popen:
+    """Rerun's own server saving what an SDK streams to it, in its own process group: `python -m rerun` runs
+    the viewer binary as a child, which a signal to the wrapper alone would leave running."""
+    return subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(save)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def _stop_viewer(server: subprocess.Popen) -> None:
+    """Ctrl-C to the server's whole group (it finishes its file and exits), then a kill if it does not."""
+    try:
+        os.killpg(server.pid, signal.SIGINT)
+        server.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait(timeout=30)
+    except ProcessLookupError:
+        pass
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGKILL)  # the viewer child, should it outlive the wrapper
+
+
 def _free_port() -> int:
     import socket
 
@@ -202,9 +228,6 @@ def _wait_listening(port: int, proc, timeout: float = 30.0) -> None:
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server, stopped, leaves no footer
 def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, oracle):
     pytest.importorskip("rerun")
-    import signal
-    import subprocess
-    import sys
 
     from ovaf_app import rerun_tree as tree
 
@@ -212,8 +235,7 @@ def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, ora
     port = _free_port()
     received = tmp_path / "viewer.rrd"
     # Rerun's own server, saving what an SDK streams to it (a headless stand-in for the viewer).
-    server = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(received)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = _start_viewer(port, received)
     try:
         _wait_listening(port, server)
         rrd = tmp_path / "q.rrd"
@@ -221,12 +243,7 @@ def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, ora
                       "--rerun-connect", f"127.0.0.1:{port}")
         assert cli_main(argv) == 0
     finally:
-        server.send_signal(signal.SIGINT)   # as Ctrl-C: the server finishes its file and exits
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=30)
+        _stop_viewer(server)
     doc = json.loads((tmp_path / "targets.json").read_text())
     n = len(store.cloud())
     for path in (rrd, received):

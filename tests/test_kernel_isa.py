@@ -1,7 +1,8 @@
 """Every instruction-set build the compiler can produce for this CPU passes the kernel tests: the build selected by
 $OVAF_NATIVE_ISA is compared with the tensor references (test_kernels.py, test_hashgrid.py) and across thread counts
 (test_kernel_threads.py) in a subprocess, so an AVX-512 machine still exercises the AVX2 and portable paths and an
-AVX2-only one the portable path. The main run covers the default (`native`) build."""
+AVX2-only one the portable path. The main run covers the default (`native`) build, so a build whose vector path
+is the native build's (x86-64-v3 on an AVX2-only CPU) is not built a second time."""
 from __future__ import annotations
 
 import os
@@ -52,6 +53,9 @@ def test_isa_build_passes_the_kernel_tests(isa):
     if isa not in native.runnable_isas():
         pytest.skip(f"this CPU cannot run {isa} code (flags missing: "
                     f"{sorted(set(native.ISA_NEEDS.get(isa, ())) - native.cpu_flags())})")
+    kern = native.kernels()
+    if kern is not None and native.loaded_isa() == "native" and kern.vector_isa() == EXPECTED_VECTOR_PATH.get(isa):
+        pytest.skip(f"the main run's native build already is the {kern.vector_isa()} path on this CPU")
     env = {**os.environ, "OVAF_NATIVE_ISA": isa}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-p", "no:randomly",
                            *KERNEL_TESTS, f"{Path(__file__).relative_to(ROOT)}::{SELF_CHECK}"], cwd=ROOT, env=env, capture_output=True, text=True,
