@@ -21,6 +21,7 @@ from .result import Region
 _OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
                      if (dx, dy, dz) > (0, 0, 0)], np.int64)  # 13 half-neighbourhood offsets
 _SHIFT = 21
+_DELTAS = (_OFFSETS[:, 0] << (2 * _SHIFT)) + (_OFFSETS[:, 1] << _SHIFT) + _OFFSETS[:, 2]  # packed offsets
 SPLIT_SHARE = 0.1   # a piece that parts a component holds at least this share of its points
 SPLIT_COVER = 0.8   # ... and such pieces together hold at least this share
 _BIAS = 1 << (_SHIFT - 1)
@@ -46,8 +47,8 @@ def cluster_labels(xyz: np.ndarray, radius: float) -> np.ndarray:
     lo, hi = cg.min(axis=0), cg.max(axis=0)
     linear = bool((lo - 1 > -_BIAS).all() and (hi + 1 < _BIAS).all())
     rows, cols = [], []
-    for off in _OFFSETS:
-        nk = cells + int(_pack(off[None])[0] - _pack(np.zeros((1, 3), np.int64))[0]) if linear else _pack(cg + off)
+    for off, delta in zip(_OFFSETS, _DELTAS):
+        nk = cells + delta if linear else _pack(cg + off)
         pos = np.searchsorted(cells, nk)
         pos_c = np.minimum(pos, c - 1)
         hit = cells[pos_c] == nk
