@@ -44,6 +44,19 @@ def _private_display() -> None:
 
 _private_display()
 
+
+def _share_the_cores() -> None:
+    """Under pytest-xdist each worker, and every process it starts, runs torch on its share of the cores: two
+    workers of two OpenMP threads each on two cores spin-wait on each other (a 26 s README example took 190 s).
+    A test that wants more threads sets them itself; an explicit OMP_NUM_THREADS is kept."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if workers < 2 or "OMP_NUM_THREADS" in os.environ:
+        return
+    os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
+
+
+_share_the_cores()
+
 # Every cache and home folder of a run lives in one temporary folder, never the user's ~/.cache/ovaf or the
 # checkout's sample_scenes/ and models/ (subprocesses inherit these). The compiled kernels' build cache
 # ($OVAF_NATIVE_DIR, default ~/.cache/ovaf/native) stays shared: it is keyed by sources, flags and CPU.
