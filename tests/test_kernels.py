@@ -125,6 +125,12 @@ def test_half_matvec_kernel_equals_float_matmul(k, m):
     out = kern.half_matvec(coef, q)
     assert out.shape == (40_003, m) and out.dtype == torch.float32
     torch.testing.assert_close(out, coef.float() @ q.T, rtol=1e-5, atol=1e-5)
+    into = torch.full((40_010, m), -7.0)                          # a row slice of a larger result, in place
+    kern.half_matvec_out(coef[3:], q, into[5:5 + 40_000])
+    assert torch.equal(into[5:5 + 40_000], kern.half_matvec(coef[3:].contiguous(), q))
+    assert (into[:5] == -7).all() and (into[5 + 40_000:] == -7).all()  # nothing outside it is written
+    with pytest.raises(RuntimeError):
+        kern.half_matvec_out(coef, q, torch.empty(40_003, m + 1))    # a wrong shape is refused
     with pytest.raises(RuntimeError):
         kern.half_matvec(coef.float(), q)            # float32 coefficients are refused, not misread
     with pytest.raises(RuntimeError):

@@ -97,6 +97,24 @@ def test_threshold_without_peak_falls_back_to_quantile():
     assert 0.005 < len(sel.indices) / len(s) < 0.015
 
 
+def test_long_score_vectors_find_the_exact_quantile_among_a_few_bins():
+    """_quantile narrows long vectors to a histogram window; it must give np.quantile's value bit for bit, at the
+    ends of the range, on ties, with non-finite scores, and where a window reaches either end."""
+    from ovaf_app.query.threshold import QUANTILE_NARROW_MIN, _quantile
+
+    rng = np.random.default_rng(4)
+    n = QUANTILE_NARROW_MIN + 12_345
+    smooth = rng.normal(0.3, 0.1, n).astype(np.float32)
+    ties = np.round(smooth * 20) / 20                                  # few distinct values: ties across bins
+    holes = smooth.copy()
+    holes[::1001], holes[7], holes[8] = np.nan, np.inf, -np.inf
+    skewed = np.concatenate([np.zeros(n - 50, np.float32), rng.random(50).astype(np.float32)])
+    for s in (smooth, ties, holes, skewed):
+        finite = s[np.isfinite(s)]
+        for q in (0.0, 1e-6, 0.01, 0.5, 0.99, 0.999999, 1.0, float(rng.random())):
+            assert _quantile(s, q) == float(np.quantile(finite, q)), q
+
+
 def test_prominent_peaks_equal_scipy_find_peaks():
     """The threshold's own peak finder against scipy.signal.find_peaks: peaks and left bases, with plateaus
     (small integer counts), ties, edges and every prominence filter the threshold uses."""

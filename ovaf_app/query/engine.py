@@ -251,18 +251,24 @@ class QueryEngine:
         out = torch.empty((hf.coef.shape[0], qk.shape[1]), dtype=torch.float32)
         for start in range(0, hf.coef.shape[0], STREAM_ROWS):  # a mapped cache: read a block, then let it go
             block = hf.coef[start:start + STREAM_ROWS]
-            out[start:start + len(block)] = self._block_scores(block, qk)
+            self._block_scores(block, qk, out[start:start + len(block)])
             release_pages(block)
         return out
 
-    def _block_scores(self, coef: torch.Tensor, qk: torch.Tensor) -> torch.Tensor:
-        """(n, m) float32 products of (n, k) coefficient rows with the (k, m) projected queries."""
+    def _block_scores(self, coef: torch.Tensor, qk: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """(n, m) float32 products of (n, k) coefficient rows with the (k, m) projected queries; `out`: a
+        contiguous (n, m) float32 tensor to write them into (the compiled kernel writes it in place)."""
         if coef.dtype == torch.float16 and self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
-            return self._kernels.half_matvec(coef, qk.T.contiguous())
-        qk = qk.to(coef.dtype)
-        if qk.shape[1] == 1:
-            return torch.mv(coef, qk[:, 0]).float()[:, None]
-        return (coef @ qk).float()
+            if out is None:
+                return self._kernels.half_matvec(coef, qk.T.contiguous())
+            self._kernels.half_matvec_out(coef, qk.T.contiguous(), out)
+            return out
+        q = qk.to(coef.dtype)
+        s = torch.mv(coef, q[:, 0]).float()[:, None] if q.shape[1] == 1 else (coef @ q).float()
+        if out is None:
+            return s
+        out.copy_(s)
+        return out
 
     def scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
         """Combined (N, m) scores, per-head (N, m) cosines and timings (ms) for validated texts."""

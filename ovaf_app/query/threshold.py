@@ -160,12 +160,35 @@ def prominent_peaks(x: np.ndarray, min_prominence: float) -> tuple[np.ndarray, n
     return np.asarray(peaks, np.int64), np.asarray(bases, np.int64)
 
 
+QUANTILE_NARROW_MIN = 1 << 20  # score vectors this long find their quantile among a histogram bin's scores
+
+
 def _quantile(scores: np.ndarray, q: float) -> float:
-    """Quantile of the finite scores (np.partition: O(N), no full sort)."""
+    """np.quantile (linear interpolation) of the finite scores, exactly. Long vectors: the two order statistics
+    it interpolates lie in a few bins of a histogram, so only the scores of those bins are partitioned (a
+    partition of all of them dominated a fallback query on a large scene); short ones partition everything."""
     s = np.asarray(scores, np.float32)
     if not np.isfinite(s.min(initial=0.0)) or not np.isfinite(s.max(initial=0.0)):
         s = s[np.isfinite(s)]
-    return float(np.quantile(s, q)) if s.size else 1.0
+    if s.size < QUANTILE_NARROW_MIN:
+        return float(np.quantile(s, q)) if s.size else 1.0
+    counts, edges = histogram(s, 1024)
+    n = int(counts.sum())
+    rank = float(q) * (n - 1)
+    lo_rank, hi_rank = int(np.floor(rank)), min(int(np.floor(rank)) + 1, n - 1)
+    cum = np.cumsum(counts)
+    b0 = int(np.searchsorted(cum, lo_rank, side="right"))
+    b1 = int(np.searchsorted(cum, hi_rank, side="right"))
+    lo_v, hi_v = edges[max(b0 - 1, 0)], edges[min(b1 + 2, len(edges) - 1)]  # a bin of margin each way
+    below = int(np.count_nonzero(s < lo_v)) if b0 > 0 else 0
+    top = b1 + 2 >= len(counts)  # one comparison per score where the window reaches an end of the range
+    inside = s if b0 == 0 and top else s[s >= lo_v] if top else s[s <= hi_v] if b0 == 0 else \
+        s[(s >= lo_v) & (s <= hi_v)]
+    if not below <= lo_rank or below + inside.size <= hi_rank:  # rounding put a statistic outside: be plain
+        return float(np.quantile(s, q))
+    a, b = np.partition(inside, (lo_rank - below, hi_rank - below))[[lo_rank - below, hi_rank - below]]
+    # np.quantile's own interpolation between the two order statistics, at the same fraction of the way.
+    return float(np.quantile(np.array([a, b], np.float32), rank - lo_rank))
 
 
 def select(scores: np.ndarray, threshold: float | None = None, top_k: int | None = None,

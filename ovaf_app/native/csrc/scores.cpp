@@ -180,18 +180,27 @@ std::string vector_isa() {
 #endif
 }
 
-// coef: (n, k) float16, contiguous; queries: (m, k) float32. -> (n, m) float32 cosines C Q^T.
-at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
+// coef: (n, k) float16, contiguous; queries: (m, k) float32; out: (n, m) float32, contiguous (a row slice of a
+// larger result is): out = C Q^T, the cosines, written in place (a streamed pass fills its result block by block
+// without a copy per block).
+void half_matvec_out(at::Tensor coef, at::Tensor queries, at::Tensor out) {
   TORCH_CHECK(coef.device().is_cpu() && coef.scalar_type() == at::kHalf && coef.dim() == 2 && coef.is_contiguous(),
               "half_matvec: coefficients must be a contiguous CPU float16 (n, k) matrix");
   queries = queries.to(at::kFloat).contiguous();
   TORCH_CHECK(queries.dim() == 2 && queries.size(1) == coef.size(1), "half_matvec: queries must be (m, k)");
   const int64_t n = coef.size(0), k = coef.size(1), m = queries.size(0);
-  at::Tensor out = at::empty({n, m}, at::kFloat);
+  TORCH_CHECK(out.device().is_cpu() && out.scalar_type() == at::kFloat && out.dim() == 2 && out.size(0) == n &&
+                  out.size(1) == m && out.is_contiguous(), "half_matvec: out must be a contiguous (n, m) float32 matrix");
   const uint16_t* C = reinterpret_cast<const uint16_t*>(coef.data_ptr<at::Half>());
   const float* Q = queries.data_ptr<float>();
   float* O = out.data_ptr<float>();
   at::parallel_for(0, n, 32768, [&](int64_t a, int64_t b) { matvec_rows(C, Q, O, a, b, k, m); });
+}
+
+// coef: (n, k) float16, contiguous; queries: (m, k) float32. -> (n, m) float32 cosines C Q^T.
+at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
+  at::Tensor out = at::empty({coef.dim() == 2 ? coef.size(0) : 0, queries.dim() == 2 ? queries.size(0) : 0}, at::kFloat);
+  half_matvec_out(coef, queries, out);
   return out;
 }
 
@@ -214,6 +223,21 @@ void range_min_max(const float* s, int64_t a, int64_t b, float& lo_out, float& h
   }
   lo = _mm512_reduce_min_ps(vlo);
   hi = _mm512_reduce_max_ps(vhi);
+#elif defined(OVAF_VEC)
+  __m256 vlo = _mm256_set1_ps(lo), vhi = _mm256_set1_ps(hi);
+  for (; i0 + 8 <= b; i0 += 8) {
+    const __m256 v = _mm256_loadu_ps(s + i0);
+    const __m256 ok = _mm256_cmp_ps(_mm256_sub_ps(v, v), _mm256_setzero_ps(), _CMP_EQ_OQ);
+    vlo = _mm256_blendv_ps(vlo, _mm256_min_ps(vlo, v), ok);
+    vhi = _mm256_blendv_ps(vhi, _mm256_max_ps(vhi, v), ok);
+  }
+  alignas(32) float l8[8], h8[8];
+  _mm256_store_ps(l8, vlo);
+  _mm256_store_ps(h8, vhi);
+  for (int r = 0; r < 8; ++r) {
+    lo = std::min(lo, l8[r]);
+    hi = std::max(hi, h8[r]);
+  }
 #endif
   for (int64_t i = i0; i < b; ++i) {
     const float v = s[i];
@@ -247,6 +271,22 @@ void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, i
     k = _mm512_mask_blend_epi32(ok, vbad, _mm512_min_epi32(k, vlast));
     _mm512_store_si512(reinterpret_cast<__m512i*>(idx), k);
     for (int r = 0; r < 16; r += 4) {
+      ++h[idx[r]];
+      ++h[stride + idx[r + 1]];
+      ++h[2 * stride + idx[r + 2]];
+      ++h[3 * stride + idx[r + 3]];
+    }
+  }
+#elif defined(OVAF_VEC)
+  const __m256 vlo0 = _mm256_set1_ps(lo), vscale = _mm256_set1_ps(scale);
+  const __m256i vlast = _mm256_set1_epi32(static_cast<int32_t>(last)), vbad = _mm256_set1_epi32(static_cast<int32_t>(bins));
+  alignas(32) int32_t idx[8];
+  for (; i + 8 <= b; i += 8) {  // 8 bin indices at once, then the (scalar) increments
+    const __m256 v = _mm256_loadu_ps(s + i);
+    const __m256 ok = _mm256_cmp_ps(_mm256_sub_ps(v, v), _mm256_setzero_ps(), _CMP_EQ_OQ);
+    const __m256i k = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_mul_ps(_mm256_sub_ps(v, vlo0), vscale)), vlast);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(idx), _mm256_blendv_epi8(vbad, k, _mm256_castps_si256(ok)));
+    for (int r = 0; r < 8; r += 4) {
       ++h[idx[r]];
       ++h[stride + idx[r + 1]];
       ++h[2 * stride + idx[r + 2]];
