@@ -104,10 +104,16 @@ def test_half_matvec_and_histogram(k, m):
     coef = torch.nn.functional.normalize(torch.randn(600_001, k, generator=g), dim=1).half()  # ragged, 3 chunks
     q = torch.randn(m, k, generator=g)
 
+    from ovaf_app.field.features import quantise_rows
+
+    rows, scale = quantise_rows(coef)
+
     def run():
         out = kern.half_matvec(coef, q)
         counts, lo_hi = kern.score_histogram(out[:, 0].contiguous(), 128)
-        return [out, counts, lo_hi]
+        quant = torch.empty(len(rows), m)
+        kern.quant_matvec_out(rows, scale, q, quant)
+        return [out, counts, lo_hi, quant]
 
     assert_bit_identical(across_threads(run))
 

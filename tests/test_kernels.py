@@ -135,3 +135,37 @@ def test_half_matvec_kernel_equals_float_matmul(k, m):
         kern.half_matvec(coef.float(), q)            # float32 coefficients are refused, not misread
     with pytest.raises(RuntimeError):
         kern.half_matvec(coef, torch.randn(m, k + 1))
+
+
+@pytest.mark.parametrize("k", [64, 32, 48, 20, 3])  # vector paths (k a multiple of 16) and the portable loop
+@pytest.mark.parametrize("m", [1, 2, 5])
+def test_quant_matvec_kernel_is_the_exact_integer_product(k, m):
+    """int8 rows times the query rounded to int16: the integer dot product exactly (any order, any CPU), scaled
+    once; within the rows' rounding of the float product."""
+    from ovaf_app.field.features import quantise_rows
+
+    kern = native.kernels()
+    if kern is None:
+        pytest.skip("compiled kernels unavailable")
+    g = torch.Generator().manual_seed(k * 10 + m)
+    rows = torch.nn.functional.normalize(torch.randn(40_005, k, generator=g), dim=1)  # odd n: 8-row blocks + tail
+    rows[7] = 0.0                                                                       # a zero row: scale 0
+    coef, scale = quantise_rows(rows)
+    assert coef.dtype == torch.int8 and scale.shape == (40_005,) and scale[7] == 0
+    assert ((coef.float() * scale[:, None] - rows).abs() <= scale[:, None] / 2 + 1e-7).all()
+    q = torch.randn(m, k, generator=g)
+    assert kern.quant_matvec_vectorised(k) == (k % 16 == 0 and kern.quant_matvec_vectorised(16))
+    out = torch.full((40_005, m), -7.0)
+    kern.quant_matvec_out(coef, scale, q, out)
+    qs = q.abs().amax(1) / 32767                                   # the kernel's query rounding, re-done here
+    qi = torch.round(q / qs[:, None]).clamp(-32767, 32767).long()
+    exact = (coef.long() @ qi.T).float() * (scale[:, None] * qs[None, :])
+    assert torch.equal(out, exact)
+    bound = (scale[:, None] / 2) * q.abs().sum(1)[None, :] + 1e-4  # |row error| <= scale / 2 per coefficient
+    assert ((out - rows @ q.T).abs() <= bound).all()
+    with pytest.raises(RuntimeError):
+        kern.quant_matvec_out(coef.half(), scale, q, out)           # float coefficients are refused, not misread
+    with pytest.raises(RuntimeError):
+        kern.quant_matvec_out(coef, scale[1:], q, out)              # scales of another length
+    with pytest.raises(RuntimeError):
+        kern.quant_matvec_out(coef, scale, q, out[:, :0])           # a wrong output shape

@@ -1,5 +1,6 @@
 """Memory-mapped feature caches: the prepared (segment-blended, observation-joined) cache in a file answers
-exactly as the cache read and blended in memory, and is mapped, reused and rebuilt when stale."""
+exactly as the cache read and blended in memory (a large one: as its int8 rounding), and is mapped, reused and
+rebuilt when stale."""
 from __future__ import annotations
 
 import os
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from ovaf_app.errors import InputError
-from ovaf_app.field.features import FeatureCache, features_path_for, map_safetensors
+from ovaf_app.field.features import FeatureCache, features_path_for, map_safetensors, quantise_rows
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import prepared
 from ovaf_app.query.config import QueryConfig
@@ -43,24 +44,53 @@ def _mapped_files(t: torch.Tensor) -> set[str]:
     return out
 
 
-def test_mapped_engine_answers_as_loaded(scene_field):
+def _answers_close(a, b) -> None:
+    """Answers of the float16 cache in memory (a) and of its quantised prepared file (b): the rows' int8
+    rounding moves a cosine by a few thousandths at most, and the selection barely."""
+    d = np.abs(a.scores - b.scores)
+    assert d.max() < 0.01 and d.mean() < 1e-3, (d.max(), d.mean())
+    sa, sb = set(a.selected.tolist()), set(b.selected.tolist())
+    assert len(sa & sb) >= 0.95 * len(sa | sb), (len(sa), len(sb), len(sa & sb))
+
+
+@pytest.mark.parametrize("int8", [False, True])
+def test_mapped_engine_answers_as_loaded(scene_field, int8, monkeypatch):
+    """A float16 prepared file answers bit for bit as the blend in memory; an int8 one (a cache of at least
+    QUANTISE_MIN_BYTES) holds exactly that blend's quantised rows and answers as it does up to their rounding."""
     store, field = scene_field
+    monkeypatch.setattr(prepared, "QUANTISE_MIN_BYTES", 0 if int8 else 1 << 62)
     ram = QueryEngine(store, field, mmap=False)
     mapped = QueryEngine(store, field, mmap=True)
     ppath = prepared.prepared_path_for(features_path_for(field))
     assert ppath.is_file()
     for h, hf in mapped.cache.heads.items():
         assert str(ppath) in _mapped_files(hf.coef), h  # the coefficients are the file's pages, not a copy
-        assert torch.equal(hf.coef, ram.cache.heads[h].coef) and torch.equal(hf.basis, ram.cache.heads[h].basis)
+        want, scale = quantise_rows(ram.cache.heads[h].coef) if int8 else (ram.cache.heads[h].coef, None)
+        assert torch.equal(hf.coef, want) and torch.equal(hf.basis, ram.cache.heads[h].basis)
+        assert (hf.scale is None) if scale is None else torch.equal(hf.scale, scale)
     assert mapped._column_weights.keys() == ram._column_weights.keys()
-    for a, b in zip(ram.run(TEXTS), mapped.run(TEXTS)):
-        assert np.array_equal(a.scores, b.scores) and np.array_equal(a.selected, b.selected)
-        assert [r.point_indices.tolist() for r in a.regions] == [r.point_indices.tolist() for r in b.regions]
+    same = _answers_close if int8 else _answers_equal
+    answers = mapped.run(TEXTS)
+    for a, b in zip(ram.run(TEXTS), answers):
+        same(a, b)
+    if int8 and mapped._kernels is not None:  # the torch reference of the integer kernel (queries not rounded)
+        from ovaf_app.query import engine as engine_mod
+
+        monkeypatch.setattr(engine_mod, "F32_COPY_BYTES", 0)  # no float32 copies: the int8 rows themselves
+        ref = QueryEngine(store, field, mmap=True)
+        ref._kernels = None
+        for a, b in zip(answers, ref.run(TEXTS)):
+            np.testing.assert_allclose(a.scores, b.scores, rtol=0, atol=1e-4)
     # Other engine options are blended in memory or prepared for their own key, with the same answers.
     for kw in ({"segment_alpha": 0.0}, {"observed_weight": 0.0}, {"observed_weight": 0.3}):
         x = QueryEngine(store, field, QueryConfig(**kw), mmap=False).run(TEXTS[:1])
         y = QueryEngine(store, field, QueryConfig(**kw), mmap=True).run(TEXTS[:1])
-        assert np.array_equal(x[0].scores, y[0].scores), kw
+        same(x[0], y[0])
+
+
+def _answers_equal(a, b) -> None:
+    assert np.array_equal(a.scores, b.scores) and np.array_equal(a.selected, b.selected)
+    assert [r.point_indices.tolist() for r in a.regions] == [r.point_indices.tolist() for r in b.regions]
 
 
 def test_prepared_file_is_reused_and_rebuilt_when_stale(scene_field):
@@ -144,12 +174,14 @@ def _resident_kb(path) -> int:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux /proc")
-def test_streamed_scan_answers_the_same_and_leaves_the_file_unmapped(scene_field, monkeypatch):
+@pytest.mark.parametrize("int8", [False, True])
+def test_streamed_scan_answers_the_same_and_leaves_the_file_unmapped(scene_field, int8, monkeypatch):
     """A mapped cache is scored block by block, each block's pages dropped once read: the same scores as one
     pass, and afterwards the process holds (almost) none of the file; without the release it holds it all."""
     from ovaf_app.query import engine as engine_mod
 
     store, field = scene_field
+    monkeypatch.setattr(prepared, "QUANTISE_MIN_BYTES", 0 if int8 else 1 << 62)
     ppath = prepared.prepared_path_for(features_path_for(field))
     monkeypatch.setattr(engine_mod, "F32_COPY_BYTES", 0)  # no float32 copies: score the mapped pages
     texts = TEXTS + ["sit on the chair"]  # two go through the mat-vec, three through the GEMM

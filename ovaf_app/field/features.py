@@ -4,6 +4,8 @@ Each head ("visual", "affordance") is stored as an orthonormal basis B (D x k, f
 coefficients C (N x k, float16) with f_hat = B c. Cosine similarity with a query q is then exactly
 C @ (B^T q / |q|) for the reconstructed features: one (N x k) half-precision mat-vec per head.
 The field's outputs live near the span of a few dozen label embeddings, so k = 32 loses little.
+A head may instead hold quantised rows (the query engine's prepared file of a large scene): C int8 with a
+float32 scale per row, row i = scale[i] * C[i] (`quantise_rows`; `HeadFeatures.rows` gives float32 rows).
 
 Files are safetensors (a JSON header, then each tensor's raw little-endian bytes): `load(path, mmap=True)`
 maps the tensors straight from the file (copy-on-write pages, read on first touch) instead of reading them,
@@ -50,10 +52,38 @@ def basis_from_gram(gram: torch.Tensor, rank: int | None) -> torch.Tensor:
     return vecs[:, -k:].flip(1).float().contiguous()
 
 
+QUANT_LEVELS = 127  # a quantised row's largest magnitude maps to this integer
+
+
+def quantise_rows(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(int8 (n, k), float32 (n,) scales) with c ~ scale[:, None] * q: each row's largest magnitude maps to
+    QUANT_LEVELS, every value rounds to the nearest level (an error of at most scale / 2); zero rows get
+    scale 0."""
+    c = c.float()
+    scale = c.abs().amax(dim=1) / QUANT_LEVELS if len(c) else torch.zeros(0)
+    q = torch.round(c / scale.clamp_min(torch.finfo(torch.float32).tiny)[:, None])
+    return q.clamp_(-QUANT_LEVELS, QUANT_LEVELS).to(torch.int8).contiguous(), scale.contiguous()
+
+
 @dataclass
 class HeadFeatures:
     basis: torch.Tensor    # (D, k) float32, orthonormal columns
-    coef: torch.Tensor     # (N, k) float16, unit rows (zero rows allowed: similarity 0)
+    coef: torch.Tensor     # (N, k) float16, unit rows (zero rows allowed: similarity 0); int8 with `scale`
+    scale: torch.Tensor | None = None  # (N,) float32 when coef is quantised: row i = scale[i] * coef[i]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the per-point data (coefficients and scales): what a scoring pass reads."""
+        extra = 0 if self.scale is None else self.scale.numel() * self.scale.element_size()
+        return self.coef.numel() * self.coef.element_size() + extra
+
+    def rows(self, idx: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
+        """(n, k) float32 coefficient rows (all, or those at `idx`), dequantised where quantised."""
+        c = self.coef if idx is None else self.coef[torch.as_tensor(idx)]
+        if self.scale is None:
+            return c.float()
+        sc = self.scale if idx is None else self.scale[torch.as_tensor(idx)]
+        return c.float() * sc[:, None]
 
     @staticmethod
     def compress(feats: np.ndarray | torch.Tensor, rank: int | None) -> "HeadFeatures":
@@ -76,11 +106,12 @@ class HeadFeatures:
         if q.shape[0] != self.basis.shape[0]:
             raise ValueError(f"query dim {q.shape[0]} != feature dim {self.basis.shape[0]}")
         qk = self.basis.T @ (q / q.norm().clamp_min(1e-12))
+        if self.scale is not None:
+            return torch.mv(self.rows(), qk)
         return torch.mv(self.coef, qk.half()).float()
 
     def dense(self, idx: np.ndarray | None = None) -> np.ndarray:
-        c = self.coef if idx is None else self.coef[torch.as_tensor(idx)]
-        return (c.float() @ self.basis.T).numpy()
+        return (self.rows(idx) @ self.basis.T).numpy()
 
 
 @dataclass
@@ -110,6 +141,8 @@ class FeatureCache:
         for h, hf in self.heads.items():
             tensors[f"{h}.basis"] = hf.basis.contiguous()
             tensors[f"{h}.coef"] = hf.coef.contiguous()
+            if hf.scale is not None:
+                tensors[f"{h}.scale"] = hf.scale.contiguous()
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata={"ovaf_meta": json.dumps(self.meta)})
 
@@ -132,8 +165,10 @@ class FeatureCache:
             for h in sorted({k.split(".")[0] for k in arrays}):
                 if f"{h}.basis" not in arrays or f"{h}.coef" not in arrays:
                     raise InputError(path, f"not a valid feature cache (head {h!r} lacks basis or coef)")
+                scale = arrays.get(f"{h}.scale")
                 heads[h] = HeadFeatures(torch.from_numpy(np.array(arrays[f"{h}.basis"], np.float32)),
-                                        torch.from_numpy(arrays[f"{h}.coef"]))
+                                        torch.from_numpy(arrays[f"{h}.coef"]),
+                                        None if scale is None else torch.from_numpy(scale))
             _check_heads(Path(path), heads, check_values, release=True)
             return FeatureCache(heads, json.loads(meta.get("ovaf_meta", "{}")), mapped=True)
         return FeatureCache._read(path, tensors=True)
@@ -154,8 +189,13 @@ class FeatureCache:
                 if not tensors:
                     return FeatureCache({}, meta)
                 heads = {}
-                for h in sorted({k.split(".")[0] for k in fh.keys()}):
-                    heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef").half())
+                keys = set(fh.keys())
+                for h in sorted({k.split(".")[0] for k in keys}):
+                    if f"{h}.scale" in keys:  # quantised rows keep their integers
+                        heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef"),
+                                                fh.get_tensor(f"{h}.scale").float())
+                    else:
+                        heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef").half())
         except Exception as exc:  # safetensors raises several types for corrupt files
             raise InputError(p, f"not a valid feature cache ({exc})") from None
         _check_heads(p, heads)
@@ -179,9 +219,16 @@ def _check_heads(p: Path, heads: dict[str, HeadFeatures], values: bool = True, r
                                 f"{tuple(hf.coef.shape)} do not fit together")
         if len(rows) != 1:
             raise InputError(p, "feature cache heads have different numbers of points")
+        if hf.scale is not None and (hf.coef.dtype != torch.int8 or hf.scale.shape != (hf.coef.shape[0],)):
+            raise InputError(p, f"feature cache head {h!r}: quantised coefficients {hf.coef.dtype} "
+                                f"{tuple(hf.coef.shape)} do not fit their scales {tuple(hf.scale.shape)}")
+        if hf.scale is None and not hf.coef.is_floating_point():
+            raise InputError(p, f"feature cache head {h!r}: {hf.coef.dtype} coefficients without scales")
         if values and not all_finite(hf.basis):
             raise InputError(p, f"feature cache head {h!r}: basis has non-finite values (NaN or inf)")
-        if values and not all_finite(hf.coef, release=release):
+        if values and hf.scale is not None and not all_finite(hf.scale, release=release):
+            raise InputError(p, f"feature cache head {h!r}: scales have non-finite values (NaN or inf)")
+        if values and hf.scale is None and not all_finite(hf.coef, release=release):
             raise InputError(p, f"feature cache head {h!r}: coefficients have non-finite values (NaN or inf); "
                                 "retrain the field")
 

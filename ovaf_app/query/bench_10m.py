@@ -8,7 +8,7 @@ writes a field: `cloud.ply`, a header-only field and its feature cache. Each mea
 process so its time and peak RSS are its own, as a user's `ovaf query` / `ovaf gui` would:
   first open     QueryEngine builds the prepared (segment-blended) cache beside the field (once per field)
   query          a fresh open maps it (engine_load_s_10m), then timed new instructions (p50) and, in the same
-                 process, the memory read bandwidth: query_floor_ms_10m = prepared coefficient bytes / bandwidth
+                 process, the memory read bandwidth: query_floor_ms_10m = prepared (int8) coefficient and scale bytes / bandwidth
   gui            `ovaf gui --query ... --quit` under Xvfb: gui_open_s_10m = the app's scene + field load time
                  (the process's start-up of Python and Open3D before it is apart, gui_process_s_10m), its
                  peak RSS (gui_peak_rss_mb_10m: with the pages of the mapped feature cache it has read) and
@@ -134,7 +134,7 @@ def _open_and_query(scene: str, field: str, runs: int) -> dict:
     out = {"load_s": load_s, "open_rss_mb": peak_rss_mb()}
     if runs:
         t = _time_queries(eng, runs, "10m")
-        nbytes = sum(eng.cache.heads[h].coef.numel() * eng.cache.heads[h].coef.element_size() for h in eng.weights)
+        nbytes = sum(eng.cache.heads[h].nbytes for h in eng.weights)  # the rows (and scales) a query reads
         bw = _bandwidth_gbs()
         out.update(query_ms=t["total"], similarity_ms=t.get("similarity", 0.0), encode_ms=t.get("encode", 0.0),
                    bandwidth=bw, floor_ms=nbytes / (bw * 1e9) * 1e3, peak_rss_mb=peak_rss_mb())

@@ -56,6 +56,12 @@ RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM 
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
+def _score_array(n: int, m: int) -> torch.Tensor:
+    """An uninitialised (n, m) float32 tensor for scores. numpy's allocator asks Linux for huge pages for large
+    arrays, torch's does not: a fresh 10 M-point score vector costs ~5 ms of page faults instead of ~25."""
+    return torch.from_numpy(np.empty((n, m), np.float32))
+
+
 @contextlib.contextmanager
 def _single_thread(enabled: bool) -> Iterator[None]:
     """Score a few queries of a small cache on one thread: a second OpenMP thread gains little on an idle machine
@@ -188,15 +194,20 @@ class QueryEngine:
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = Knowledge.load()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
+        self._scale_np = {h: hf.scale.numpy() for h, hf in cache.heads.items() if hf.scale is not None}
         # One or two instructions go through the compiled half-precision mat-vec (native/csrc/scores.cpp), which
-        # reads the coefficients at memory speed. Batches, and builds without it or without F16C, use torch;
-        # small caches keep float32 copies for that, as torch's half mat-vec is bound by conversion.
-        kern = native.kernels() if all(hf.coef.dtype == torch.float16 for hf in cache.heads.values()) else None
-        fast = kern is not None and all(kern.half_matvec_vectorised(hf.coef.shape[1]) for hf in cache.heads.values())
+        # reads the coefficients at memory speed; quantised rows (a prepared cache) go through its integer
+        # mat-vec for any number. Half-precision batches, and builds without the kernels' vector paths, use
+        # torch; small caches keep float32 copies for that, as torch's half mat-vec is bound by conversion.
+        kern = native.kernels()
+        fast = kern is not None and all(
+            kern.quant_matvec_vectorised(hf.coef.shape[1]) if hf.scale is not None else
+            hf.coef.dtype == torch.float16 and kern.half_matvec_vectorised(hf.coef.shape[1])
+            for hf in cache.heads.values())
         self._kernels = kern if fast else None
-        self._coef_bytes = sum(hf.coef.numel() * hf.coef.element_size() for hf in cache.heads.values())
+        self._coef_bytes = sum(hf.nbytes for hf in cache.heads.values())
         small = sum(hf.coef.numel() for hf in cache.heads.values()) * 4 <= F32_COPY_BYTES
-        self._coef_f32 = {h: hf.coef.float() for h, hf in cache.heads.items()} if small else {}
+        self._coef_f32 = {h: hf.rows() for h, hf in cache.heads.items()} if small else {}
         # A mapped cache is scored block by block, each block's pages dropped from the resident set once read:
         # the page cache keeps the file while memory allows, the process holds one block (DECISIONS.md).
         self._stream = cache.mapped and not small
@@ -214,7 +225,8 @@ class QueryEngine:
             check_finite(fpath, cache)
             try:
                 seg = ensure_segments(store) if self.smoothing > 0 else None
-                prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key)
+                prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key,
+                                        quantise=prepared.quantised(fpath))
             except OSError:
                 return None
             got = prepared.open_prepared(path, key)
@@ -244,30 +256,40 @@ class QueryEngine:
         qk = hf.basis.T @ qt.T                   # (k, m)
         if head in self._column_weights:         # field and observation blocks: (1 - w) and w
             qk = qk * self._column_weights[head][:, None]
-        kernel = self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES
-        coef = hf.coef if kernel else self._coef_f32.get(head, hf.coef)
-        if coef is not hf.coef or not self._stream:
-            return self._block_scores(coef, qk)
-        out = torch.empty((hf.coef.shape[0], qk.shape[1]), dtype=torch.float32)
-        for start in range(0, hf.coef.shape[0], STREAM_ROWS):  # a mapped cache: read a block, then let it go
-            block = hf.coef[start:start + STREAM_ROWS]
-            self._block_scores(block, qk, out[start:start + len(block)])
-            release_pages(block)
+        kernel = self._kernels is not None and (hf.scale is not None or qk.shape[1] <= KERNEL_MAX_QUERIES)
+        f32 = None if kernel else self._coef_f32.get(head)
+        out = _score_array(hf.coef.shape[0], qk.shape[1])
+        if f32 is not None:
+            return self._block_scores(f32, None, qk, out)
+        rows = STREAM_ROWS if self._stream else max(1, hf.coef.shape[0])
+        for start in range(0, hf.coef.shape[0], rows):  # a mapped cache: read a block, then let it go
+            block = hf.coef[start:start + rows]
+            scale = None if hf.scale is None else hf.scale[start:start + rows]
+            self._block_scores(block, scale, qk, out[start:start + len(block)])
+            if self._stream:
+                release_pages(block)
+                if scale is not None:
+                    release_pages(scale)
         return out
 
-    def _block_scores(self, coef: torch.Tensor, qk: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-        """(n, m) float32 products of (n, k) coefficient rows with the (k, m) projected queries; `out`: a
-        contiguous (n, m) float32 tensor to write them into (the compiled kernel writes it in place)."""
-        if coef.dtype == torch.float16 and self._kernels is not None and qk.shape[1] <= KERNEL_MAX_QUERIES:
-            if out is None:
-                return self._kernels.half_matvec(coef, qk.T.contiguous())
+    def _block_scores(self, coef: torch.Tensor, scale: torch.Tensor | None, qk: torch.Tensor,
+                      out: torch.Tensor) -> torch.Tensor:
+        """`out` (n, m) float32, contiguous, filled with the products of (n, k) coefficient rows (times `scale`
+        where quantised) with the (k, m) projected queries."""
+        if self._kernels is not None and scale is not None:
+            self._kernels.quant_matvec_out(coef, scale, qk.T.contiguous(), out)
+        elif self._kernels is not None and coef.dtype == torch.float16 and qk.shape[1] <= KERNEL_MAX_QUERIES:
             self._kernels.half_matvec_out(coef, qk.T.contiguous(), out)
-            return out
-        q = qk.to(coef.dtype)
-        s = torch.mv(coef, q[:, 0]).float()[:, None] if q.shape[1] == 1 else (coef @ q).float()
-        if out is None:
-            return s
-        out.copy_(s)
+        elif scale is not None:  # the reference of the integer kernel (float32 rows: the query is not rounded)
+            torch.mm(coef.float(), qk, out=out).mul_(scale[:, None])
+        elif coef.dtype == torch.float32:
+            if qk.shape[1] == 1:
+                torch.mv(coef, qk[:, 0], out=out[:, 0])
+            else:
+                torch.mm(coef, qk, out=out)
+        else:
+            q = qk.to(coef.dtype)
+            out.copy_(torch.mv(coef, q[:, 0])[:, None] if q.shape[1] == 1 else coef @ q)
         return out
 
     def scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
@@ -285,7 +307,10 @@ class QueryEngine:
         for head, w in self.weights.items():
             s = self._head_scores(head, q[head])
             per_head[head] = s
-            combined = s * (w / total_w) if combined is None else combined.add_(s, alpha=w / total_w)
+            if combined is None:
+                combined = torch.mul(s, w / total_w, out=_score_array(*s.shape))
+            else:
+                combined.add_(s, alpha=w / total_w)
         t2 = time.perf_counter()
         out = combined.numpy()
         return out, {h: v.numpy() for h, v in per_head.items()}, {"encode": (t1 - t0) * 1e3, "similarity": (t2 - t1) * 1e3}
@@ -349,6 +374,8 @@ class QueryEngine:
         if self._stream:  # naming the regions read the selection's rows, scattered over the file: let them go
             for hf in self.cache.heads.values():
                 release_pages(hf.coef)
+                if hf.scale is not None:
+                    release_pages(hf.scale)
         return results
 
     def _room_points(self, room: Room) -> np.ndarray:
@@ -402,7 +429,10 @@ class QueryEngine:
         head, table_k = next(iter(emb.items()))
         if len(idx) > 4096:  # a region's mean feature: a spread sample is enough
             idx = idx[np.linspace(0, len(idx) - 1, 4096).astype(np.int64)]
-        c = self._coef_np[head][idx].astype(np.float32).mean(0)
+        c = self._coef_np[head][idx].astype(np.float32)
+        if head in self._scale_np:
+            c *= self._scale_np[head][idx][:, None]
+        c = c.mean(0)
         sims = table_k @ (c / max(float(np.linalg.norm(c)), 1e-12))
         order = np.argsort(-sims)[: max(1, int(k))]
         return [(int(i), entries[i][1], float(sims[i])) for i in order]

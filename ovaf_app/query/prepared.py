@@ -6,7 +6,11 @@ and concatenated heads are streamed, block by block, into `<field>.prepared.safe
 cache, which later opens map without reading (`FeatureCache.load(mmap=True)`). The file records the key it
 was made for (feature file size and time, segment config, smoothing, whether observations are included,
 `PREPARED_VERSION`) and is rebuilt when the key changes. The arithmetic per element is that of
-`segments.smooth_coefficients` + `engine._with_observations` (the tests compare them bit for bit).
+`segments.smooth_coefficients` + `engine._with_observations`, in the cache's float16 (the tests compare them bit
+for bit). A feature cache of at least QUANTISE_MIN_BYTES is prepared as int8 rows with a scale each
+(`features.quantise_rows` of those float16 rows, tested bit for bit too): the scoring pass, bound by reading the
+rows, reads one byte per coefficient with integer dot products (native/csrc/scores.cpp); smaller caches keep
+the float16 values exactly (DECISIONS.md: the quantisation's effect on the metrics).
 """
 from __future__ import annotations
 
@@ -18,13 +22,19 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..field.features import FeatureCache, HeadFeatures, map_safetensors, write_streaming
+from ..field.features import FeatureCache, HeadFeatures, map_safetensors, quantise_rows, write_streaming
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..scene.segments import SMOOTH_BLOCK, SegmentConfig
 
-PREPARED_VERSION = 1
+PREPARED_VERSION = 2  # 2: int8 rows with scales for caches of QUANTISE_MIN_BYTES (1: float16 always)
 PREPARED_SUFFIX = ".prepared.safetensors"
 MMAP_MIN_BYTES = 128 << 20  # caches at least this large are mapped (and prepared on disk) by default
+QUANTISE_MIN_BYTES = 512 << 20  # feature caches at least this large (~2 M points) are prepared as int8 rows
+
+
+def quantised(features_path: Path) -> bool:
+    """Whether the prepared file of this feature cache holds int8 rows (by the cache file's size)."""
+    return features_path.stat().st_size >= QUANTISE_MIN_BYTES
 
 
 def prepared_path_for(features_path: Path) -> Path:
@@ -36,8 +46,8 @@ def prepared_path_for(features_path: Path) -> Path:
 def prepared_key(features_path: Path, smoothing: float, with_observed: bool) -> str:
     st = features_path.stat()
     return json.dumps({"version": PREPARED_VERSION, "features": [st.st_size, st.st_mtime_ns], "smoothing": smoothing,
-                       "observed": bool(with_observed), "segments": SegmentConfig().digest() if smoothing > 0 else None},
-                      sort_keys=True)
+                       "observed": bool(with_observed), "segments": SegmentConfig().digest() if smoothing > 0 else None,
+                       "int8": quantised(features_path)}, sort_keys=True)
 
 
 def _segment_means(coef: torch.Tensor, lab: torch.Tensor, alpha: float) -> torch.Tensor:
@@ -72,15 +82,21 @@ def _plan(cache: FeatureCache, with_observed: bool) -> dict[str, tuple[HeadFeatu
 
 
 def build_prepared(cache: FeatureCache, segments: np.ndarray | None, smoothing: float, with_observed: bool,
-                   out: Path, key: str) -> None:
-    """Stream the blended, concatenated heads of `cache` into `out` (memory: the segment tables and one block)."""
+                   out: Path, key: str, quantise: bool = False) -> None:
+    """Stream the blended, concatenated heads of `cache` into `out`, as int8 rows with scales if `quantise`
+    (memory: the segment tables, one block, and the rows' scales until they are written after the rows)."""
     lab = torch.as_tensor(np.asarray(segments, np.int64)) if smoothing > 0 else None
     plan = _plan(cache, with_observed)
-    specs, blocks_meta = {}, {}
+    specs, blocks_meta, scales = {}, {}, {}
     for h, (hf, ob) in plan.items():
         k = hf.basis.shape[1] + (ob.basis.shape[1] if ob is not None else 0)
         specs[f"{h}.basis"] = (np.float32, (hf.basis.shape[0], k))
-        specs[f"{h}.coef"] = (np.dtype(str(hf.coef.dtype).replace("torch.", "")), (hf.coef.shape[0], k))
+        if quantise:
+            specs[f"{h}.coef"] = (np.int8, (hf.coef.shape[0], k))
+            specs[f"{h}.scale"] = (np.float32, (hf.coef.shape[0],))
+            scales[h] = np.empty(hf.coef.shape[0], np.float32)
+        else:
+            specs[f"{h}.coef"] = (np.dtype(str(hf.coef.dtype).replace("torch.", "")), (hf.coef.shape[0], k))
         blocks_meta[h] = [hf.basis.shape[1], ob.basis.shape[1] if ob is not None else 0]
 
     def blocks(name: str) -> Iterator[np.ndarray]:
@@ -89,11 +105,20 @@ def build_prepared(cache: FeatureCache, segments: np.ndarray | None, smoothing: 
         if what == "basis":
             yield (torch.cat([hf.basis, ob.basis], 1) if ob is not None else hf.basis).numpy()
             return
+        if what == "scale":  # filled while the rows were written (they come first in `specs`)
+            yield scales[h]
+            return
         parts = [hf] + ([ob] if ob is not None else [])
         means = [_segment_means(p.coef, lab, smoothing) if lab is not None else None for p in parts]
         for a in range(0, hf.coef.shape[0], SMOOTH_BLOCK):
             bl = [_blend(p.coef, lab, m, smoothing, a).to(hf.coef.dtype) for p, m in zip(parts, means)]
-            yield (torch.cat(bl, 1) if len(bl) > 1 else bl[0]).numpy()
+            rows = torch.cat(bl, 1) if len(bl) > 1 else bl[0]
+            if not quantise:
+                yield rows.numpy()
+                continue
+            q, sc = quantise_rows(rows)
+            scales[h][a:a + len(sc)] = sc.numpy()
+            yield q.numpy()
 
     meta = {**cache.meta, "prepared": {"key": key, "blocks": blocks_meta}}
     write_streaming(out, specs, {"ovaf_meta": json.dumps(meta)}, blocks)

@@ -411,6 +411,8 @@ std::vector<at::Tensor> info_nce_forward(at::Tensor cos, at::Tensor inv, double 
 at::Tensor half_matvec(at::Tensor coef, at::Tensor queries);
 void half_matvec_out(at::Tensor coef, at::Tensor queries, at::Tensor out);
 bool half_matvec_vectorised(int64_t k);
+void quant_matvec_out(at::Tensor coef, at::Tensor scale, at::Tensor queries, at::Tensor out);
+bool quant_matvec_vectorised(int64_t k);
 std::string vector_isa();
 std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 
@@ -428,6 +430,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("half_matvec", &half_matvec, "float16 coefficients times float32 queries, (n, m) float32 (CPU)");
   m.def("half_matvec_out", &half_matvec_out, "half_matvec written into a contiguous (n, m) float32 out (CPU)");
   m.def("half_matvec_vectorised", &half_matvec_vectorised, "whether half_matvec has a vector path for rows of k coefficients");
+  m.def("quant_matvec_out", &quant_matvec_out, "int8 rows with per-row scales times queries, into out (CPU)");
+  m.def("quant_matvec_vectorised", &quant_matvec_vectorised, "whether quant_matvec has a vector path for rows of k");
   m.def("vector_isa", &vector_isa, "the vector path this build compiled: avx512, avx2 or portable");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
   m.def("segment_components", &segment_components, "components of the kNN segmentation graph (CPU)");

@@ -19,7 +19,7 @@
 #include <type_traits>
 #include <vector>
 
-#if defined(__AVX512F__) || defined(__F16C__)
+#if defined(__AVX512F__) || defined(__F16C__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
@@ -202,6 +202,149 @@ at::Tensor half_matvec(at::Tensor coef, at::Tensor queries) {
   at::Tensor out = at::empty({coef.dim() == 2 ? coef.size(0) : 0, queries.dim() == 2 ? queries.size(0) : 0}, at::kFloat);
   half_matvec_out(coef, queries, out);
   return out;
+}
+
+// Quantised rows (a prepared cache of a large scene, query/prepared.py): C (n, k) int8 with a float32 scale per
+// row, row i = scale[i] * C[i, :]. Each query is rounded once to int16 with a scale of its own (|q| / 32767:
+// a relative error of 1.5e-5, far below the rows' own rounding), so a dot product is exact integer arithmetic:
+// int8 widened to int16 and multiplied pairwise into int32 lanes (vpmaddwd), summed in any order to the same
+// integer, converted and scaled once. The vector path and the portable loop therefore agree bit for bit on
+// every CPU, and the pass reads 1 byte per coefficient instead of 2. Sums stay inside int32 for k <= 256
+// (127 * 32767 * 256 < 2^31); longer rows are refused.
+namespace {
+
+constexpr int64_t kQuantMaxK = 256;
+
+// The query rounded to int16: q ~ qscale * qi.
+float quantise_query(const float* q, int64_t k, int16_t* qi) {
+  float top = 0.0f;
+  for (int64_t c = 0; c < k; ++c) top = std::max(top, std::fabs(q[c]));
+  const float qscale = top > 0.0f ? top / 32767.0f : 1.0f;
+  for (int64_t c = 0; c < k; ++c)
+    qi[c] = static_cast<int16_t>(std::max(-32767.0f, std::min(32767.0f, std::nearbyint(q[c] / qscale))));
+  return qscale;
+}
+
+#if defined(__AVX2__)
+// Row i's NV * 16 coefficients widened to int16, times query qj, as 8 int32 partial sums.
+template <int NV>
+inline __m256i quant_row_dot(const __m256i* x, const int16_t* qj) {
+  __m256i acc = _mm256_madd_epi16(x[0], _mm256_loadu_si256(reinterpret_cast<const __m256i*>(qj)));
+  for (int c = 1; c < NV; ++c)
+    acc = _mm256_add_epi32(acc, _mm256_madd_epi16(x[c], _mm256_loadu_si256(reinterpret_cast<const __m256i*>(qj + c * 16))));
+  return acc;
+}
+
+template <int NV>
+inline void quant_load(const int8_t* row, __m256i* x) {
+  for (int c = 0; c < NV; ++c)
+    x[c] = _mm256_cvtepi8_epi16(_mm_loadu_si128(reinterpret_cast<const __m128i*>(row + c * 16)));
+}
+
+inline int32_t hsum_epi32(__m256i acc) {
+  __m128i h = _mm_add_epi32(_mm256_castsi256_si128(acc), _mm256_extracti128_si256(acc, 1));
+  h = _mm_add_epi32(h, _mm_shuffle_epi32(h, 0x4E));
+  h = _mm_add_epi32(h, _mm_shuffle_epi32(h, 0xB1));
+  return _mm_cvtsi128_si32(h);
+}
+
+// The 8 sums of a[0..7] as one vector (lane r = sum of a[r]): a tree of horizontal adds.
+inline __m256i sum8_epi32(const __m256i* a) {
+  const __m256i u0 = _mm256_hadd_epi32(_mm256_hadd_epi32(a[0], a[1]), _mm256_hadd_epi32(a[2], a[3]));
+  const __m256i u1 = _mm256_hadd_epi32(_mm256_hadd_epi32(a[4], a[5]), _mm256_hadd_epi32(a[6], a[7]));
+  const __m128i s0 = _mm_add_epi32(_mm256_castsi256_si128(u0), _mm256_extracti128_si256(u0, 1));
+  const __m128i s1 = _mm_add_epi32(_mm256_castsi256_si128(u1), _mm256_extracti128_si256(u1, 1));
+  return _mm256_inserti128_si256(_mm256_castsi128_si256(s0), s1, 1);
+}
+
+template <int NV>
+void quant_rows_vec(const int8_t* __restrict__ C, const float* __restrict__ S, const int16_t* __restrict__ QI,
+                    const float* __restrict__ QS, float* __restrict__ O, int64_t a, int64_t b, int64_t m) {
+  constexpr int64_t k = NV * 16;
+  int64_t i = a;
+  if (m == 1) {  // the interactive case: 8 rows at a time, one reduction tree and one scaled store per 8
+    const __m256 qs = _mm256_set1_ps(QS[0]);
+    for (; i + 8 <= b; i += 8) {
+      __m256i acc[8];
+      for (int r = 0; r < 8; ++r) {
+        __m256i x[NV];
+        quant_load<NV>(C + (i + r) * k, x);
+        acc[r] = quant_row_dot<NV>(x, QI);
+      }
+      const __m256 dot = _mm256_cvtepi32_ps(sum8_epi32(acc));
+      _mm256_storeu_ps(O + i, _mm256_mul_ps(dot, _mm256_mul_ps(_mm256_loadu_ps(S + i), qs)));
+    }
+  }
+  for (; i < b; ++i) {
+    __m256i x[NV];
+    quant_load<NV>(C + i * k, x);
+    for (int64_t j = 0; j < m; ++j)
+      O[i * m + j] = static_cast<float>(hsum_epi32(quant_row_dot<NV>(x, QI + j * k))) * (S[i] * QS[j]);
+  }
+}
+#endif
+
+// Calls f(std::integral_constant<int, NV>) for the quantised row widths k = NV * 16 with a vector path.
+template <class F>
+bool with_quant_width(int64_t k, F&& f) {
+#if defined(__AVX2__)
+  switch (k % 16 == 0 ? k / 16 : 0) {
+    case 1: f(std::integral_constant<int, 1>{}); return true;
+    case 2: f(std::integral_constant<int, 2>{}); return true;
+    case 3: f(std::integral_constant<int, 3>{}); return true;
+    case 4: f(std::integral_constant<int, 4>{}); return true;
+    case 6: f(std::integral_constant<int, 6>{}); return true;
+    case 8: f(std::integral_constant<int, 8>{}); return true;
+    default: return false;
+  }
+#else
+  (void)k;
+  (void)f;
+  return false;
+#endif
+}
+
+void quant_rows(const int8_t* __restrict__ C, const float* __restrict__ S, const int16_t* __restrict__ QI,
+                const float* __restrict__ QS, float* __restrict__ O, int64_t a, int64_t b, int64_t k, int64_t m) {
+#if defined(__AVX2__)
+  if (with_quant_width(k, [&](auto nv) { quant_rows_vec<decltype(nv)::value>(C, S, QI, QS, O, a, b, m); })) return;
+#endif
+  for (int64_t i = a; i < b; ++i)  // the portable loop: the same integers, the same final rounding
+    for (int64_t j = 0; j < m; ++j) {
+      int32_t acc = 0;
+      for (int64_t c = 0; c < k; ++c) acc += static_cast<int32_t>(C[i * k + c]) * static_cast<int32_t>(QI[j * k + c]);
+      O[i * m + j] = static_cast<float>(acc) * (S[i] * QS[j]);
+    }
+}
+
+}  // namespace
+
+// Whether this build has the vector path for quantised rows of k coefficients (AVX2; k = 16, 32, 48, 64, 96, 128).
+bool quant_matvec_vectorised(int64_t k) {
+  return with_quant_width(k, [](auto) {});
+}
+
+// coef: (n, k) int8, contiguous; scale: (n,) float32; queries: (m, k) float32; out: (n, m) float32, contiguous.
+// out = (scale * C) Q^T, with each query rounded to int16 (above).
+void quant_matvec_out(at::Tensor coef, at::Tensor scale, at::Tensor queries, at::Tensor out) {
+  TORCH_CHECK(coef.device().is_cpu() && coef.scalar_type() == at::kChar && coef.dim() == 2 && coef.is_contiguous(),
+              "quant_matvec: coefficients must be a contiguous CPU int8 (n, k) matrix");
+  const int64_t n = coef.size(0), k = coef.size(1);
+  TORCH_CHECK(k > 0 && k <= kQuantMaxK, "quant_matvec: rows of 1 to 256 coefficients");
+  TORCH_CHECK(scale.device().is_cpu() && scale.scalar_type() == at::kFloat && scale.dim() == 1 && scale.size(0) == n &&
+                  scale.is_contiguous(), "quant_matvec: scale must be a contiguous (n,) float32 vector");
+  queries = queries.to(at::kFloat).contiguous();
+  TORCH_CHECK(queries.dim() == 2 && queries.size(1) == k, "quant_matvec: queries must be (m, k)");
+  const int64_t m = queries.size(0);
+  TORCH_CHECK(out.device().is_cpu() && out.scalar_type() == at::kFloat && out.dim() == 2 && out.size(0) == n &&
+                  out.size(1) == m && out.is_contiguous(), "quant_matvec: out must be a contiguous (n, m) float32 matrix");
+  std::vector<int16_t> qi(m * k);
+  std::vector<float> qs(m);
+  for (int64_t j = 0; j < m; ++j) qs[j] = quantise_query(queries.data_ptr<float>() + j * k, k, qi.data() + j * k);
+  const int8_t* C = coef.data_ptr<int8_t>();
+  const float* S = scale.data_ptr<float>();
+  float* O = out.data_ptr<float>();
+  at::parallel_for(0, n, 32768, [&](int64_t a, int64_t b) { quant_rows(C, S, qi.data(), qs.data(), O, a, b, k, m); });
 }
 
 // Histogram of the finite scores over [min, max] of the finite scores, `bins` equal bins, with the index
