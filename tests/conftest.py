@@ -10,6 +10,7 @@ os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 import atexit
 import shutil
+import sys
 import subprocess
 import tempfile
 import time
@@ -64,6 +65,15 @@ _RUN_TMP = Path(tempfile.mkdtemp(prefix="ovaf-tests-"))
 os.environ["OVAF_CACHE"] = str(_RUN_TMP / "cache")
 os.environ["OVAF_HOME"] = str(_RUN_TMP / "home")
 atexit.register(shutil.rmtree, _RUN_TMP, ignore_errors=True)
+
+
+def pytest_unconfigure(config) -> None:
+    """Remove the run's folder once the tests are done, after the text encoders' pending embeddings are written
+    (their exit-time flush would otherwise make its cache folder again after the atexit removal)."""
+    text = sys.modules.get("ovaf_app.perception.text")
+    if text is not None:
+        text.flush_all()
+    shutil.rmtree(_RUN_TMP, ignore_errors=True)
 
 import numpy as np
 import pytest

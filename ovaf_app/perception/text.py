@@ -252,7 +252,9 @@ def _mean_pooled_pipeline(model) -> tuple | None:
 
 
 @atexit.register
-def _flush_all() -> None:
+def flush_all() -> None:
+    """Write every loaded encoder's pending embeddings to its disk cache (also run at exit); a caller that
+    removes a cache folder flushes first, or the exit would write into it again."""
     for enc in list(_ENCODERS.values()):
         enc.flush()
 

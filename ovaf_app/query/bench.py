@@ -108,7 +108,7 @@ def _time_queries(engine, runs: int, tag: str) -> dict[str, float]:
 
 
 def run(quick: bool = False) -> dict:
-    from ..perception.text import TextEncoder
+    from ..perception.text import TextEncoder, flush_all
 
     from .engine import QueryEngine
 
@@ -134,4 +134,5 @@ def run(quick: bool = False) -> dict:
                 out["query_floor_ms_2m"] = round(nbytes / (bw * 1e9) * 1e3, 2)
                 out["query_2m_over_floor"] = round(out["query_ms_p50_2m"] / out["query_floor_ms_2m"], 2)
             del engine, cache, store
+        flush_all()  # the new embeddings go to this folder now, not into its removed path at exit
     return out
