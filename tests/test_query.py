@@ -133,6 +133,25 @@ def test_prominent_peaks_equal_scipy_find_peaks():
         np.testing.assert_array_equal(bases, props["left_bases"])
 
 
+def test_grid_components_kernel_equals_the_numpy_reference():
+    """The compiled cell-graph components give the reference's labels, numbered alike, on clustered, sparse,
+    negative, single-cell and single-point selections; coordinates beyond the packing take the reference."""
+    from ovaf_app.query.regions import cluster_labels
+
+    if native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    rng = np.random.default_rng(8)
+    blobs = np.concatenate([rng.normal(c, 0.02, (400, 3)) for c in rng.uniform(-1, 1, (12, 3))])
+    cases = [blobs, rng.uniform(-3, 3, (5000, 3)), rng.uniform(0, 0.01, (50, 3)), np.array([[0.5, -0.2, 7.0]]),
+             np.array([[0.0, 0, 0], [0.031, 0, 0], [0.062, 0.03, -0.03], [0.2, 0, 0]]),  # a chain, then a gap
+             np.array([[0.0, 0, 0], [1e6, 0, 0]])]                                       # beyond the packing
+    for pts in cases:
+        for radius in (0.03, 0.011, 0.5):
+            got, want = cluster_labels(pts, radius), cluster_labels(pts, radius, use_native=False)
+            np.testing.assert_array_equal(got, want)
+    assert cluster_labels(cases[4], 0.03).tolist() == [0, 0, 0, 1]
+
+
 def test_histogram_kernel_equals_numpy_bincount():
     if native.kernels() is None:
         pytest.skip("compiled kernels unavailable")

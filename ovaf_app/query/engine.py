@@ -57,8 +57,9 @@ PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the wo
 
 
 def _score_array(n: int, m: int) -> torch.Tensor:
-    """An uninitialised (n, m) float32 tensor for scores. numpy's allocator asks Linux for huge pages for large
-    arrays, torch's does not: a fresh 10 M-point score vector costs ~5 ms of page faults instead of ~25."""
+    """An uninitialised (n, m) float32 tensor for scores, from numpy's allocator: it asks Linux for huge pages
+    for large arrays and torch's does not, so a fresh large score array costs far fewer page faults
+    (DECISIONS.md, fifth stop)."""
     return torch.from_numpy(np.empty((n, m), np.float32))
 
 

@@ -13,9 +13,11 @@ confident regions rank first. Regions smaller than `min_points` are dropped (unl
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .. import native
 from .result import Region
 
 _OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
@@ -32,20 +34,25 @@ def _pack(g: np.ndarray) -> np.ndarray:
     return (g[:, 0] << (2 * _SHIFT)) | (g[:, 1] << _SHIFT) | g[:, 2]
 
 
-def cluster_labels(xyz: np.ndarray, radius: float) -> np.ndarray:
-    """(M,) component label per point (0..C-1) of the radius-grid graph of `xyz`."""
+def cluster_labels(xyz: np.ndarray, radius: float, use_native: bool = True) -> np.ndarray:
+    """(M,) component label per point (0..C-1) of the radius-grid graph of `xyz`, numbered in the order of
+    their first cell by packed key. The compiled pass (native/csrc/segments.cpp grid_components) when available
+    and the coordinates fit its packing; this numpy + scipy path is its reference (tested label for label)."""
     m = len(xyz)
     if m == 0:
         return np.zeros(0, np.int64)
     g = np.floor(np.asarray(xyz, np.float64) / max(radius, 1e-9)).astype(np.int64)
     keys = _pack(g)
-    cells, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-    c = len(cells)
     # Packing is linear while every coordinate stays inside its field (checked), so a neighbour's key is the
     # cell's key plus the packed offset, and the shifted keys stay sorted (a faster search).
-    cg = g[first]  # one grid coordinate per cell, in `cells` order
-    lo, hi = cg.min(axis=0), cg.max(axis=0)
+    lo, hi = g.min(axis=0), g.max(axis=0)
     linear = bool((lo - 1 > -_BIAS).all() and (hi + 1 < _BIAS).all())
+    kern = native.kernels() if use_native and linear else None
+    if kern is not None:
+        return kern.grid_components(torch.from_numpy(keys)).numpy()
+    cells, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    c = len(cells)
+    cg = g[first]  # one grid coordinate per cell, in `cells` order
     rows, cols = [], []
     for off, delta in zip(_OFFSETS, _DELTAS):
         nk = cells + delta if linear else _pack(cg + off)

@@ -419,6 +419,7 @@ std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 // segments.cpp
 at::Tensor segment_components(at::Tensor xyz, at::Tensor normals, at::Tensor known, at::Tensor colors, int64_t k,
                               double radius, double min_cos, double color_tol);
+at::Tensor grid_components(at::Tensor keys);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("info_nce_forward", &info_nce_forward, "grouped InfoNCE with its gradients (CPU)");
@@ -434,5 +435,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("quant_matvec_vectorised", &quant_matvec_vectorised, "whether quant_matvec has a vector path for rows of k");
   m.def("vector_isa", &vector_isa, "the vector path this build compiled: avx512, avx2 or portable");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
+  m.def("grid_components", &grid_components, "components of the 26-connected occupied cells of packed keys (CPU)");
   m.def("segment_components", &segment_components, "components of the kNN segmentation graph (CPU)");
 }

@@ -125,12 +125,11 @@ void rows_vec(const uint16_t* __restrict__ C, const float* __restrict__ Q, float
 }
 #endif
 
-// Calls f(std::integral_constant<int, NC>) for the row widths k = NC * L that have a vector path (the one list
-// of them) and says whether it did.
-template <class F>
-bool with_vector_width(int64_t k, F&& f) {
-#ifdef OVAF_VEC
-  switch (k % L == 0 ? k / L : 0) {
+// Calls f(std::integral_constant<int, N>) for k = N * Lanes with N in the one list of widths the vector paths
+// are instantiated for (1, 2, 3, 4, 6, 8), and says whether it did.
+template <int64_t Lanes, class F>
+bool dispatch_width(int64_t k, F&& f) {
+  switch (k % Lanes == 0 ? k / Lanes : 0) {
     case 1: f(std::integral_constant<int, 1>{}); return true;
     case 2: f(std::integral_constant<int, 2>{}); return true;
     case 3: f(std::integral_constant<int, 3>{}); return true;
@@ -139,6 +138,13 @@ bool with_vector_width(int64_t k, F&& f) {
     case 8: f(std::integral_constant<int, 8>{}); return true;
     default: return false;
   }
+}
+
+// The half-precision row widths k = NC * L that have a vector path.
+template <class F>
+bool with_vector_width(int64_t k, F&& f) {
+#ifdef OVAF_VEC
+  return dispatch_width<L>(k, f);
 #else
   (void)k;
   (void)f;
@@ -284,19 +290,11 @@ void quant_rows_vec(const int8_t* __restrict__ C, const float* __restrict__ S, c
 }
 #endif
 
-// Calls f(std::integral_constant<int, NV>) for the quantised row widths k = NV * 16 with a vector path.
+// The quantised row widths k = NV * 16 that have a vector path.
 template <class F>
 bool with_quant_width(int64_t k, F&& f) {
 #if defined(__AVX2__)
-  switch (k % 16 == 0 ? k / 16 : 0) {
-    case 1: f(std::integral_constant<int, 1>{}); return true;
-    case 2: f(std::integral_constant<int, 2>{}); return true;
-    case 3: f(std::integral_constant<int, 3>{}); return true;
-    case 4: f(std::integral_constant<int, 4>{}); return true;
-    case 6: f(std::integral_constant<int, 6>{}); return true;
-    case 8: f(std::integral_constant<int, 8>{}); return true;
-    default: return false;
-  }
+  return dispatch_width<16>(k, f);
 #else
   (void)k;
   (void)f;
@@ -395,6 +393,17 @@ void range_min_max(const float* s, int64_t a, int64_t b, float& lo_out, float& h
 // Counts of s[a, b) into h (4 interleaved sub-histograms of `bins` + 1 entries: scores cluster, so consecutive
 // points often hit the same bin, and one counter array would serialise on that store-to-load dependency; entry
 // `bins` collects non-finite scores).
+// The increments for N bin indices, spread over the 4 sub-histograms in turn.
+template <int N>
+inline void count_lanes(const int32_t* idx, int64_t* h, int64_t stride) {
+  for (int r = 0; r < N; r += 4) {
+    ++h[idx[r]];
+    ++h[stride + idx[r + 1]];
+    ++h[2 * stride + idx[r + 2]];
+    ++h[3 * stride + idx[r + 3]];
+  }
+}
+
 void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, int64_t bins, int64_t* h) {
   const int64_t last = bins - 1, stride = bins + 1;
   auto bin = [&](float v) -> int64_t {
@@ -413,12 +422,7 @@ void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, i
     __m512i k = _mm512_cvttps_epi32(_mm512_mul_ps(_mm512_sub_ps(v, vlo0), vscale));
     k = _mm512_mask_blend_epi32(ok, vbad, _mm512_min_epi32(k, vlast));
     _mm512_store_si512(reinterpret_cast<__m512i*>(idx), k);
-    for (int r = 0; r < 16; r += 4) {
-      ++h[idx[r]];
-      ++h[stride + idx[r + 1]];
-      ++h[2 * stride + idx[r + 2]];
-      ++h[3 * stride + idx[r + 3]];
-    }
+    count_lanes<16>(idx, h, stride);
   }
 #elif defined(OVAF_VEC)
   const __m256 vlo0 = _mm256_set1_ps(lo), vscale = _mm256_set1_ps(scale);
@@ -429,12 +433,7 @@ void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, i
     const __m256 ok = _mm256_cmp_ps(_mm256_sub_ps(v, v), _mm256_setzero_ps(), _CMP_EQ_OQ);
     const __m256i k = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_mul_ps(_mm256_sub_ps(v, vlo0), vscale)), vlast);
     _mm256_store_si256(reinterpret_cast<__m256i*>(idx), _mm256_blendv_epi8(vbad, k, _mm256_castps_si256(ok)));
-    for (int r = 0; r < 8; r += 4) {
-      ++h[idx[r]];
-      ++h[stride + idx[r + 1]];
-      ++h[2 * stride + idx[r + 2]];
-      ++h[3 * stride + idx[r + 3]];
-    }
+    count_lanes<8>(idx, h, stride);
   }
 #endif
   for (; i + 4 <= b; i += 4) {

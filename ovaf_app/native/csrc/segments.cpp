@@ -160,3 +160,56 @@ at::Tensor segment_components(at::Tensor xyz, at::Tensor normals, at::Tensor kno
   }
   return labels;
 }
+
+// Components of the cell graph of a query's selected points (ovaf_app/query/regions.py cluster_labels is the
+// reference and the tests compare the two label for label): each point falls in the cell floor(xyz / radius);
+// two occupied cells are linked when they are the same or 26-neighbours. Cells are numbered in the order of their
+// packed keys (21 bits per axis, biased, as regions._pack), and a component's label is its order of first
+// appearance in that numbering, as scipy's connected_components numbers them. keys: (m,) int64 packed cell keys
+// (the caller packs and checks the coordinates fit); returns (m,) int64 labels.
+at::Tensor grid_components(at::Tensor keys) {
+  TORCH_CHECK(keys.device().is_cpu() && keys.scalar_type() == at::kLong && keys.dim() == 1 && keys.is_contiguous(),
+              "grid_components: keys must be a contiguous CPU int64 vector");
+  const int64_t m = keys.size(0);
+  const int64_t* key = keys.data_ptr<int64_t>();
+  at::Tensor out = at::empty({m}, at::kLong);
+  int64_t* lab = out.data_ptr<int64_t>();
+  if (m == 0) return out;
+  std::vector<std::pair<int64_t, int64_t>> order(m);  // (key, point), sorted
+  for (int64_t i = 0; i < m; ++i) order[i] = {key[i], i};
+  std::sort(order.begin(), order.end());
+  std::vector<int64_t> cells;          // distinct keys, ascending
+  std::vector<int64_t> cell_of(m);     // each point's cell
+  for (int64_t i = 0; i < m; ++i) {
+    if (cells.empty() || cells.back() != order[i].first) cells.push_back(order[i].first);
+    cell_of[order[i].second] = static_cast<int64_t>(cells.size()) - 1;
+  }
+  const int64_t c = static_cast<int64_t>(cells.size());
+  constexpr int kShift = 21;
+  std::vector<int64_t> parent(c);
+  std::iota(parent.begin(), parent.end(), 0);
+  for (int dx = -1; dx <= 1; ++dx)
+    for (int dy = -1; dy <= 1; ++dy)
+      for (int dz = -1; dz <= 1; ++dz) {
+        if (!(dx > 0 || (dx == 0 && (dy > 0 || (dy == 0 && dz > 0))))) continue;  // the 13 half-neighbours
+        const int64_t delta = (static_cast<int64_t>(dx) << (2 * kShift)) + (static_cast<int64_t>(dy) << kShift) + dz;
+        // The packing is linear, so cells[i] + delta rises with i: one merge-like pass finds every neighbour.
+        for (int64_t i = 0, j = 0; i < c; ++i) {
+          const int64_t want = cells[i] + delta;
+          while (j < c && cells[j] < want) ++j;
+          if (j == c) break;
+          if (cells[j] != want) continue;
+          const int64_t a = find_root(parent, i), b = find_root(parent, j);
+          if (a != b) parent[std::max(a, b)] = std::min(a, b);
+        }
+      }
+  std::vector<int64_t> cell_label(c, -1), root_label(c, -1);
+  int64_t next = 0;
+  for (int64_t i = 0; i < c; ++i) {
+    const int64_t r = find_root(parent, i);
+    if (root_label[r] < 0) root_label[r] = next++;
+    cell_label[i] = root_label[r];
+  }
+  for (int64_t i = 0; i < m; ++i) lab[i] = cell_label[cell_of[i]];
+  return out;
+}
