@@ -274,7 +274,7 @@ def test_gui_streams_each_answer_to_a_rerun_viewer(trained_kitchen, tmp_path):
         rep, _ = _run_gui(tmp_path, scene, "--field", str(field), "--query", text,
                           "--rerun-connect", f"127.0.0.1:{port}")
     finally:
-        _stop_viewer(server)
+        _stop_viewer(server, saving=received)
     assert "refrigerator" in rep["regions"][0]["part"] and rep["labels"][0].startswith("#1 ")
     got = _rrd(received)
     slug = tree.query_slug(text, 0)

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -189,8 +190,17 @@ def _start_viewer(port: int, save: Path) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
 
-def _stop_viewer(server: subprocess.Popen) -> None:
-    """Ctrl-C to the server's whole group (it finishes its file and exits), then a kill if it does not."""
+def _stop_viewer(server: subprocess.Popen, saving: Path | None = None) -> None:
+    """Ctrl-C to the server's whole group (it finishes its file and exits), then a kill if it does not.
+    `saving`: the file the server writes; first wait until it stops growing, since the SDK's flush returns once
+    the data is sent, and a busy server may still be writing what it received (a stop then loses the tail)."""
+    if saving is not None and server.poll() is None:
+        size, still, deadline = -1, 0.0, time.monotonic() + 30
+        while still < 1.0 and time.monotonic() < deadline:
+            now = saving.stat().st_size if saving.exists() else -1
+            still = still + 0.1 if now == size else 0.0
+            size = now
+            time.sleep(0.1)
     try:
         os.killpg(server.pid, signal.SIGINT)
         server.wait(timeout=30)
@@ -243,7 +253,7 @@ def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, ora
                       "--rerun-connect", f"127.0.0.1:{port}")
         assert cli_main(argv) == 0
     finally:
-        _stop_viewer(server)
+        _stop_viewer(server, saving=received)
     doc = json.loads((tmp_path / "targets.json").read_text())
     n = len(store.cloud())
     for path in (rrd, received):
@@ -253,7 +263,9 @@ def test_rerun_recording_one_tree_blueprint_and_live_viewer_stream(tmp_path, ora
             slug = tree.query_slug(text, i)
             scores = got[f"/{tree.query_entity(slug, tree.SCORES)}"]
             assert len(scores["Points3D:colors"][0]) == n and len(scores["score"][0]) == n
-            hist = got[f"/{tree.panel_entity(slug, tree.HISTOGRAM)}"]["BarChart:values"][0][0]["buffer"]
+            entity = f"/{tree.panel_entity(slug, tree.HISTOGRAM)}"
+            assert entity in got, (path.name, sorted(got))  # which recording lacks it, and what it holds
+            hist = got[entity]["BarChart:values"][0][0]["buffer"]
             assert sum(hist) == n   # every (finite) score in one bin
             legend = got[f"/{tree.panel_entity(slug, tree.LEGEND)}"]["TextDocument:text"][0][0]
             assert text in legend and "threshold: 0.3000" in legend
