@@ -33,7 +33,9 @@ from ovaf_app.scene.store import SceneStore
 
 ROOT = Path(__file__).resolve().parents[1]
 FRIDGE, TAP = "open the fridge", "I want some water from the tap"
-SIGNAL_GRACE_S = 10  # a signalled command must be gone this soon
+SIGNAL_GRACE_S = 20  # a signalled command must be gone this soon: unwinding and exit take ~2 s idle, ~4 s beside
+# three busy processes, and over 10 s once in a loaded CI run; the 30 s holds keep a command that ignored the
+# signal apart (it would finish its hold and exit 0)
 
 
 @dataclass
