@@ -191,11 +191,10 @@ class FeatureCache:
                 heads = {}
                 keys = set(fh.keys())
                 for h in sorted({k.split(".")[0] for k in keys}):
-                    if f"{h}.scale" in keys:  # quantised rows keep their integers
-                        heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef"),
-                                                fh.get_tensor(f"{h}.scale").float())
-                    else:
-                        heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(), fh.get_tensor(f"{h}.coef").half())
+                    scale = fh.get_tensor(f"{h}.scale").float() if f"{h}.scale" in keys else None
+                    coef = fh.get_tensor(f"{h}.coef")  # quantised rows keep their integers
+                    heads[h] = HeadFeatures(fh.get_tensor(f"{h}.basis").float(),
+                                            coef if scale is not None else coef.half(), scale)
         except Exception as exc:  # safetensors raises several types for corrupt files
             raise InputError(p, f"not a valid feature cache ({exc})") from None
         _check_heads(p, heads)

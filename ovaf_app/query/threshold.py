@@ -180,10 +180,11 @@ def _quantile(scores: np.ndarray, q: float) -> float:
     b0 = int(np.searchsorted(cum, lo_rank, side="right"))
     b1 = int(np.searchsorted(cum, hi_rank, side="right"))
     lo_v, hi_v = edges[max(b0 - 1, 0)], edges[min(b1 + 2, len(edges) - 1)]  # a bin of margin each way
-    below = int(np.count_nonzero(s < lo_v)) if b0 > 0 else 0
-    top = b1 + 2 >= len(counts)  # one comparison per score where the window reaches an end of the range
-    inside = s if b0 == 0 and top else s[s >= lo_v] if top else s[s <= hi_v] if b0 == 0 else \
-        s[(s >= lo_v) & (s <= hi_v)]
+    keep = s >= lo_v if b0 > 0 else None  # a window reaching an end of the range needs no comparison there
+    below = s.size - int(np.count_nonzero(keep)) if keep is not None else 0  # s is finite: the rest lie below
+    if b1 + 2 < len(counts):
+        keep = s <= hi_v if keep is None else keep & (s <= hi_v)
+    inside = s if keep is None else s[keep]
     if not below <= lo_rank or below + inside.size <= hi_rank:  # rounding put a statistic outside: be plain
         return float(np.quantile(s, q))
     a, b = np.partition(inside, (lo_rank - below, hi_rank - below))[[lo_rank - below, hi_rank - below]]
