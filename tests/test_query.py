@@ -15,14 +15,14 @@ from ovaf_app.cli import main as cli_main
 from ovaf_app.errors import InputError, OvafError
 from ovaf_app.eval.oracle import make_scene, oracle_cache
 from ovaf_app import native
-from ovaf_app.field.features import features_path_for
+from ovaf_app.field.features import FeatureCache, features_path_for
 from ovaf_app.field.io import save_header_only_field
 from ovaf_app.query import export
 from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
-from ovaf_app.query.regions import find_regions
+from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
 from ovaf_app.scene.ply import read_ply
@@ -610,3 +610,53 @@ def test_parting_the_kept_components_gives_what_parting_every_one_gives():
             b, mb, _ = _kept(fast, w, 5, max_regions)
             assert np.allclose(ma[a], mb[b]), (trial, max_regions)
             assert [sorted(np.flatnonzero(ref == i)) for i in a] == [sorted(np.flatnonzero(fast == i)) for i in b]
+
+
+def test_best_part_keeps_the_decoded_part_with_the_highest_mean_score():
+    rng = np.random.default_rng(0)
+    parts = np.repeat([7, 3, 9], [500, 60, 5])           # front, handle, a few stray points
+    scores = np.concatenate([rng.normal(0.66, 0.004, 500), rng.normal(0.68, 0.004, 60), np.full(5, 0.9)])
+    keep = best_part(parts, scores)
+    np.testing.assert_array_equal(keep, parts == 3)      # the handle; the 5 strays are below PART_MIN_POINTS
+    assert best_part(np.full(100, 4), scores[:100]) is None          # one part: whole
+    assert best_part(parts[500:], scores[500:], min_points=100) is None  # no part large enough: whole
+    small = np.repeat([1, 2], [PART_MIN_POINTS, PART_MIN_POINTS - 1])
+    np.testing.assert_array_equal(best_part(small, np.linspace(0, 1, len(small))), small == 1)
+    tie = best_part(np.repeat([5, 2], 30), np.full(60, 0.5))
+    np.testing.assert_array_equal(tie, np.repeat([5, 2], 30) == 2)  # ties: the lower label
+    assert best_part(np.zeros(0, np.int64), np.zeros(0)) is None
+
+
+def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):
+    """A fridge door and handle whose features blend (each 0.8 of the other's description embedding): the
+    automatic threshold takes both in one region, and the decoded parts cut it to the handle."""
+    store, _, _ = oracle
+    enc = TextEncoder.load(None)
+    parts, pid = store.gt_parts(), store.gt_part_ids()
+    texts = [p["description"] for p in parts] + ["background"]
+    emb = enc.encode(texts)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    aff = emb[np.where(pid >= 0, pid, len(parts))]
+    aff[pid == 0] = emb[0] + 0.8 * emb[1]
+    aff[pid == 1] = emb[1] + 0.8 * emb[0]
+    vis = enc.encode([p["object"] for p in parts] + ["wall"])[np.where(pid >= 0, pid, len(parts))]
+    meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
+            "field_variant": "oracle", "aff_texts": texts}
+    cache = FeatureCache.from_dense({"affordance": aff, "visual": vis}, meta, rank=32)
+    got = {}
+    for refine in (False, True):
+        cfg = QueryConfig(region_cell_voxels=6, segment_alpha=0, refine_parts=refine)  # door and handle touch
+        eng = QueryEngine.from_cache(store, cache, cfg)
+        got[refine] = eng.run(["pull the handle of the refrigerator"])[0]
+        assert got[refine].mode == "auto"
+    whole, cut = got[False], got[True]
+    assert len(whole.regions) == 1 and set(np.unique(pid[whole.selected])) == {0, 1}
+    np.testing.assert_array_equal(cut.selected, np.flatnonzero(pid == 1))
+    assert len(cut.regions) == 1 and set(np.unique(pid[cut.regions[0].point_indices])) == {1}
+    assert cut.regions[0].target is not None and cut.regions[0].target.affordance == "pull"
+    # A manual threshold keeps every point above it.
+    eng = QueryEngine.from_cache(store, cache, QueryConfig(region_cell_voxels=6, segment_alpha=0))
+    manual = eng.run(["pull the handle of the refrigerator"], threshold=whole.threshold)[0]
+    np.testing.assert_array_equal(manual.selected, whole.selected)
+    with pytest.raises(OvafError, match="refine_parts"):
+        QueryConfig(refine_parts="yes")

@@ -36,6 +36,11 @@ class QueryConfig:
     region_split_voxels: float = 1.5
     """Finer cell, in scene voxels (at least MIN_REGION_CELL_M), whose grid parts a region into touching
     instances when its pieces are instances, not speckle (query/regions.py); 0 disables the parting."""
+    refine_parts: bool = True
+    """Cut each region of an automatic selection to its best part: of the parts its points' features decode
+    to (the field's vocabulary), the one with the highest mean score (query/regions.py best_part), so "open a
+    drawer" answers with the handle, not the handle and the front around it; false keeps every point above the
+    threshold."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
@@ -50,6 +55,8 @@ class QueryConfig:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if not float(self.region_split_voxels) >= 0:
             raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
+        if not isinstance(self.refine_parts, bool):
+            raise OvafError(f"query config: refine_parts must be true or false, got {self.refine_parts!r}")
         if int(self.max_regions) < 1:
             raise OvafError(f"query config: max_regions must be >= 1, got {self.max_regions}")
 

@@ -19,6 +19,9 @@ point's geometric segment (scene/segments.py: normal-, colour- and gap-bounded s
 scene), f' = normalise(alpha f_segment + (1 - alpha) f), alpha = QueryConfig.segment_alpha (0 disables it).
 Label noise averages out within a surface patch while a handle, cut from its door by creases and colour,
 keeps its own feature. Queries cost nothing extra.
+
+Parts (per query): each region of an automatic selection is cut to its best part (regions.best_part), the
+part being the vocabulary entry a point's feature decodes to (QueryConfig.refine_parts).
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .regions import find_regions
+from .regions import best_part, find_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult
@@ -53,6 +56,7 @@ F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size 
 KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch's GEMM beyond (DECISIONS.md)
 STREAM_ROWS = 1 << 19      # rows of a mapped cache scored (and released) at a time: 32 MB at 32 columns
 RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM may round last bits otherwise)
+DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time (bounded temporaries)
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
@@ -356,8 +360,9 @@ class QueryEngine:
                              cfg=self.threshold_config)
                 sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
-            regions = find_regions(xyz, s, sel.indices, sel.threshold, radius=self.region_cell,
-                                   max_regions=self.max_regions, split_radius=self.region_split)
+            regions = self._regions(s, sel.indices, sel.threshold)
+            if self.config.refine_parts and sel.mode in ("auto", "fallback"):
+                sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -378,6 +383,38 @@ class QueryEngine:
                 if hf.scale is not None:
                     release_pages(hf.scale)
         return results
+
+    def _regions(self, s: np.ndarray, selected: np.ndarray, threshold: float) -> list:
+        return find_regions(self.cloud.xyz, s, selected, threshold, radius=self.region_cell,
+                            max_regions=self.max_regions, split_radius=self.region_split)
+
+    def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list
+                      ) -> tuple[np.ndarray, list]:
+        """(selection, regions) with each region cut to its best decoded part (regions.best_part); the
+        regions are found again on what stays selected, as a cut can part a region in two."""
+        drop = []
+        for r in regions:
+            keep = best_part(self._decoded(r.point_indices), s[r.point_indices])
+            if keep is not None:
+                drop.append(r.point_indices[~keep])
+        if not drop:
+            return selected, regions
+        selected = np.setdiff1d(selected, np.concatenate(drop), assume_unique=True)
+        return selected, self._regions(s, selected, threshold)
+
+    def _decoded(self, idx: np.ndarray) -> np.ndarray:
+        """(M,) index of the vocabulary entry whose description best matches each point's feature (argmax of
+        the cosines; a row's norm and quantisation scale, both positive, do not change it)."""
+        _, emb = self._vocabulary()
+        if not emb:
+            return np.zeros(len(idx), np.int64)
+        head, table = next(iter(emb.items()))
+        table_t = np.ascontiguousarray(np.asarray(table, np.float32).T)
+        out = np.empty(len(idx), np.int64)
+        for a in range(0, len(idx), DECODE_BLOCK):
+            rows = self._coef_np[head][idx[a:a + DECODE_BLOCK]].astype(np.float32)
+            out[a:a + len(rows)] = np.argmax(rows @ table_t, axis=1)
+        return out
 
     def _room_points(self, room: Room) -> np.ndarray:
         """Indices (ascending) of the cloud points inside `room`'s box, computed once per room."""

@@ -9,6 +9,12 @@ SPLIT_COVER of it (the hob's four zones, a cupboard's doors; a selection of ever
 many small pieces and stays whole). Pieces of a parted component that are below the share stay pieces.
 Score mass of a region = sum over its points of (score - threshold) + a small floor, so larger and more
 confident regions rank first. Regions smaller than `min_points` are dropped (unless that drops all).
+
+Parts inside a region (`best_part`): a region often holds two parts of one object whose scores differ by less
+than the histogram threshold can resolve (a drawer's handle and its front, a cabinet's handles on its doors).
+Given the part each point's feature decodes to (the engine names it from the field's vocabulary), the region
+keeps the decoded part with the highest mean score among those of PART_MIN_POINTS points or more; the other
+points leave the selection.
 """
 from __future__ import annotations
 
@@ -27,6 +33,7 @@ _DELTAS = (_OFFSETS[:, 0] << (2 * _SHIFT)) + (_OFFSETS[:, 1] << _SHIFT) + _OFFSE
 SPLIT_SHARE = 0.1   # a piece that parts a component holds at least this share of its points
 SPLIT_COVER = 0.8   # ... and such pieces together hold at least this share
 _BIAS = 1 << (_SHIFT - 1)
+PART_MIN_POINTS = 20  # a decoded part inside a region competes when it has this many points (as min_peak_points)
 
 
 def _pack(g: np.ndarray) -> np.ndarray:
@@ -146,3 +153,25 @@ def find_regions(xyz: np.ndarray, scores: np.ndarray, selected: np.ndarray, thre
         regions.append(Region(point_indices=selected[members], score=float(mass[i]),
                               centroid=p.mean(axis=0), extent=hi - lo))
     return regions
+
+
+def best_part(parts: np.ndarray, scores: np.ndarray, min_points: int = PART_MIN_POINTS) -> np.ndarray | None:
+    """(M,) bool mask of a region's points on its best part, or None when the region stays whole.
+
+    `parts`: (M,) int decoded part (vocabulary entry) per point; `scores`: (M,) their scores. The best part is
+    the one of at least `min_points` points with the highest mean score (ties: the lower label); the region
+    stays whole when it decodes to one part only or no part reaches `min_points`."""
+    parts = np.asarray(parts)
+    if parts.size == 0:
+        return None
+    labels, inv, count = np.unique(parts, return_inverse=True, return_counts=True)
+    if len(labels) < 2:
+        return None
+    inv = inv.reshape(-1)
+    mean = np.bincount(inv, weights=np.asarray(scores, np.float64), minlength=len(labels)) / count
+    ok = count >= min_points
+    if not ok.any():
+        return None
+    best = int(np.flatnonzero(ok)[np.argmax(mean[ok])])
+    keep = inv == best
+    return None if keep.all() else keep

@@ -50,7 +50,8 @@ class QueryResult:
     query: str
     scores: np.ndarray            # (N,) float32 combined similarity per cloud point
     threshold: float
-    selected: np.ndarray          # (K,) int64 indices with score above the threshold (or top-k)
+    selected: np.ndarray          # (K,) int64 ascending indices answering: above the threshold (or top-k), less
+                                  # the weaker parts an automatic selection's regions were cut from
     regions: list[Region]         # best first
     mode: str = "auto"            # "auto" (histogram peak), "manual", "top-k", "fallback"
     timing_ms: dict[str, float] = field(default_factory=dict)
