@@ -22,6 +22,7 @@ from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
+from ovaf_app.query.intent import is_handover
 from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
@@ -660,3 +661,18 @@ def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefe
     np.testing.assert_array_equal(manual.selected, whole.selected)
     with pytest.raises(OvafError, match="refine_parts"):
         QueryConfig(refine_parts="yes")
+
+
+def test_a_hand_over_request_lets_the_grasping_parts_compete_first():
+    for text in ("give me the knife", "Hand me the scissors", "please bring me a cup", "could you pass me the salt",
+                 "  fetch  me the marker"):
+        assert is_handover(text), text
+    for text in ("the knife", "cut the bread with the knife", "give the plant some water", "I gave up"):
+        assert not is_handover(text), text
+    parts = np.repeat([4, 8], [40, 120])                  # blade (higher scores), handle
+    scores = np.concatenate([np.full(40, 0.7), np.full(120, 0.6)])
+    np.testing.assert_array_equal(best_part(parts, scores), parts == 4)
+    np.testing.assert_array_equal(best_part(parts, scores, preferred=np.array([8])), parts == 8)
+    # A preferred part below PART_MIN_POINTS does not compete: the best of the rest wins.
+    few = np.repeat([4, 8], [150, 10])
+    np.testing.assert_array_equal(best_part(few, np.linspace(1, 0, 160), preferred=np.array([8])), few == 4)

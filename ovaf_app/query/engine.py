@@ -44,6 +44,7 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
+from .intent import GRASP_AFFORDANCES, is_handover
 from .regions import best_part, find_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
@@ -362,7 +363,8 @@ class QueryEngine:
             t1 = time.perf_counter()
             regions = self._regions(s, sel.indices, sel.threshold)
             if self.config.refine_parts and sel.mode in ("auto", "fallback"):
-                sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions)
+                sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions,
+                                                          grasp=is_handover(text))
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -388,13 +390,18 @@ class QueryEngine:
         return find_regions(self.cloud.xyz, s, selected, threshold, radius=self.region_cell,
                             max_regions=self.max_regions, split_radius=self.region_split)
 
-    def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list
-                      ) -> tuple[np.ndarray, list]:
-        """(selection, regions) with each region cut to its best decoded part (regions.best_part); the
-        regions are found again on what stays selected, as a cut can part a region in two."""
+    def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
+                      grasp: bool = False) -> tuple[np.ndarray, list]:
+        """(selection, regions) with each region cut to its best decoded part (regions.best_part; `grasp`:
+        a hand-over request, whose grasping parts compete first, query/intent.py); the regions are found
+        again on what stays selected, as a cut can part a region in two."""
+        preferred = None
+        if grasp:
+            entries = self._vocabulary()[0]
+            preferred = np.array([i for i, (aff, _, _) in enumerate(entries) if aff in GRASP_AFFORDANCES], np.int64)
         drop = []
         for r in regions:
-            keep = best_part(self._decoded(r.point_indices), s[r.point_indices])
+            keep = best_part(self._decoded(r.point_indices), s[r.point_indices], preferred=preferred)
             if keep is not None:
                 drop.append(r.point_indices[~keep])
         if not drop:

@@ -155,12 +155,14 @@ def find_regions(xyz: np.ndarray, scores: np.ndarray, selected: np.ndarray, thre
     return regions
 
 
-def best_part(parts: np.ndarray, scores: np.ndarray, min_points: int = PART_MIN_POINTS) -> np.ndarray | None:
+def best_part(parts: np.ndarray, scores: np.ndarray, min_points: int = PART_MIN_POINTS,
+              preferred: np.ndarray | None = None) -> np.ndarray | None:
     """(M,) bool mask of a region's points on its best part, or None when the region stays whole.
 
     `parts`: (M,) int decoded part (vocabulary entry) per point; `scores`: (M,) their scores. The best part is
     the one of at least `min_points` points with the highest mean score (ties: the lower label); the region
-    stays whole when it decodes to one part only or no part reaches `min_points`."""
+    stays whole when it decodes to one part only or no part reaches `min_points`. `preferred`: labels that
+    compete alone when one of them reaches `min_points` (the grasping parts of a hand-over request)."""
     parts = np.asarray(parts)
     if parts.size == 0:
         return None
@@ -172,6 +174,8 @@ def best_part(parts: np.ndarray, scores: np.ndarray, min_points: int = PART_MIN_
     ok = count >= min_points
     if not ok.any():
         return None
+    if preferred is not None and (ok & np.isin(labels, preferred)).any():
+        ok &= np.isin(labels, preferred)
     best = int(np.flatnonzero(ok)[np.argmax(mean[ok])])
     keep = inv == best
     return None if keep.all() else keep
