@@ -58,6 +58,7 @@ KERNEL_MAX_QUERIES = 2     # the compiled mat-vec up to this many queries; torch
 STREAM_ROWS = 1 << 19      # rows of a mapped cache scored (and released) at a time: 32 MB at 32 columns
 RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM may round last bits otherwise)
 DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time (bounded temporaries)
+DECODE_CANDIDATES = 8   # a region's points decode among this many entries nearest its mean feature
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
@@ -393,34 +394,41 @@ class QueryEngine:
     def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
                       grasp: bool = False) -> tuple[np.ndarray, list]:
         """(selection, regions) with each region cut to its best decoded part (regions.best_part; `grasp`:
-        a hand-over request, whose grasping parts compete first, query/intent.py); the regions are found
-        again on what stays selected, as a cut can part a region in two."""
+        a hand-over request, whose grasping parts compete first, query/intent.py). A cut region's remaining
+        points are parted into regions again (a cut can leave two handles of one cabinet apart); the regions
+        are ranked by score mass again and the first `max_regions` kept."""
         preferred = None
         if grasp:
             entries = self._vocabulary()[0]
             preferred = np.array([i for i, (aff, _, _) in enumerate(entries) if aff in GRASP_AFFORDANCES], np.int64)
-        drop = []
+        drop, out = [], []
         for r in regions:
             keep = best_part(self._decoded(r.point_indices), s[r.point_indices], preferred=preferred)
-            if keep is not None:
-                drop.append(r.point_indices[~keep])
+            if keep is None:
+                out.append(r)
+                continue
+            drop.append(r.point_indices[~keep])
+            out += self._regions(s, np.sort(r.point_indices[keep]), threshold)
         if not drop:
             return selected, regions
         selected = np.setdiff1d(selected, np.concatenate(drop), assume_unique=True)
-        return selected, self._regions(s, selected, threshold)
+        out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
+        return selected, out[:self.max_regions]
 
     def _decoded(self, idx: np.ndarray) -> np.ndarray:
-        """(M,) index of the vocabulary entry whose description best matches each point's feature (argmax of
-        the cosines; a row's norm and quantisation scale, both positive, do not change it)."""
+        """(M,) vocabulary index of the entry whose description best matches each point's feature, among the
+        DECODE_CANDIDATES entries nearest the points' mean feature (argmax of the cosines; a row's norm and
+        quantisation scale, both positive, do not change it)."""
         _, emb = self._vocabulary()
-        if not emb:
+        if not emb or len(idx) == 0:
             return np.zeros(len(idx), np.int64)
         head, table = next(iter(emb.items()))
-        table_t = np.ascontiguousarray(np.asarray(table, np.float32).T)
+        cand = np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64)
+        table_t = np.ascontiguousarray(np.asarray(table, np.float32)[cand].T)
         out = np.empty(len(idx), np.int64)
         for a in range(0, len(idx), DECODE_BLOCK):
             rows = self._coef_np[head][idx[a:a + DECODE_BLOCK]].astype(np.float32)
-            out[a:a + len(rows)] = np.argmax(rows @ table_t, axis=1)
+            out[a:a + len(rows)] = cand[np.argmax(rows @ table_t, axis=1)]
         return out
 
     def _room_points(self, room: Room) -> np.ndarray:
