@@ -22,7 +22,7 @@ from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
-from ovaf_app.query.intent import is_handover
+from ovaf_app.query.intent import is_handover, names_a_thing
 from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
@@ -655,6 +655,9 @@ def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefe
     np.testing.assert_array_equal(cut.selected, np.flatnonzero(pid == 1))
     assert len(cut.regions) == 1 and set(np.unique(pid[cut.regions[0].point_indices])) == {1}
     assert cut.regions[0].target is not None and cut.regions[0].target.affordance == "pull"
+    # A bare noun phrase names the whole thing: its region is not cut.
+    thing = eng.run(["the refrigerator"])[0]
+    assert set(np.unique(pid[thing.regions[0].point_indices])) == {0, 1}
     # A manual threshold keeps every point above it.
     eng = QueryEngine.from_cache(store, cache, QueryConfig(region_cell_voxels=6, segment_alpha=0))
     manual = eng.run(["pull the handle of the refrigerator"], threshold=whole.threshold)[0]
@@ -669,6 +672,10 @@ def test_a_hand_over_request_lets_the_grasping_parts_compete_first():
         assert is_handover(text), text
     for text in ("the knife", "cut the bread with the knife", "give the plant some water", "I gave up"):
         assert not is_handover(text), text
+    for text in ("the green bottle", "The fridge", "a mug", "my keys", "the cupboard doors"):
+        assert names_a_thing(text), text
+    for text in ("open the fridge", "the light is too dim so turn it on please", "theatre seats", "give me a mug"):
+        assert not names_a_thing(text), text
     parts = np.repeat([4, 8], [40, 120])                  # blade (higher scores), handle
     scores = np.concatenate([np.full(40, 0.7), np.full(120, 0.6)])
     np.testing.assert_array_equal(best_part(parts, scores), parts == 4)

@@ -44,7 +44,7 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .intent import GRASP_AFFORDANCES, is_handover
+from .intent import GRASP_AFFORDANCES, is_handover, names_a_thing
 from .regions import best_part, find_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
@@ -363,7 +363,7 @@ class QueryEngine:
                 sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
             regions = self._regions(s, sel.indices, sel.threshold)
-            if self.config.refine_parts and sel.mode in ("auto", "fallback"):
+            if self.config.refine_parts and sel.mode in ("auto", "fallback") and not names_a_thing(text):
                 sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions,
                                                           grasp=is_handover(text))
             t2 = time.perf_counter()

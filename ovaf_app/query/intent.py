@@ -1,5 +1,9 @@
 """What an instruction asks for beyond its embedding's similarity to the features.
 
+A bare noun phrase ("the green bottle", "the fridge") names a thing: it is answered with all of it, so its regions
+are not cut to one part (regions.best_part); an instruction with an action ("open a drawer") is answered at
+the part to act on.
+
 A hand-over request ("give me the knife", "hand me the scissors, please", "bring me a cup") is answered at a
 part a gripper holds: where a region's points decode to several parts (regions.best_part), only the parts with
 a grasping affordance (GRASP_AFFORDANCES: the knife's handle, not its blade) compete when the region has one.
@@ -17,3 +21,13 @@ def is_handover(text: str) -> bool:
     """Whether the instruction asks for an object to be handed over (leading request verbs, after any
     "please" / "could you")."""
     return bool(_HANDOVER.match(" ".join(str(text).split())))
+
+
+_THING = re.compile(r"^(?:the|a|an|this|that|these|those|my|your|our|some)\s", re.IGNORECASE)
+THING_MAX_WORDS = 6  # a determiner-led instruction longer than this is read as a sentence, not a name
+
+
+def names_a_thing(text: str) -> bool:
+    """Whether the instruction is a bare noun phrase: a determiner first, at most THING_MAX_WORDS words."""
+    words = " ".join(str(text).split())
+    return bool(_THING.match(words)) and len(words.split()) <= THING_MAX_WORDS
