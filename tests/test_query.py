@@ -683,3 +683,26 @@ def test_a_hand_over_request_lets_the_grasping_parts_compete_first():
     # A preferred part below PART_MIN_POINTS does not compete: the best of the rest wins.
     few = np.repeat([4, 8], [150, 10])
     np.testing.assert_array_equal(best_part(few, np.linspace(1, 0, 160), preferred=np.array([8])), few == 4)
+
+
+def test_a_hand_over_request_on_a_blade_answers_at_the_same_objects_handle(oracle):
+    """The fridge's door and handle relabelled as a (large) knife's blade and handle: "give me the sharp blade"
+    selects the blade only, and the hand-over moves the answer to the handle within reach of it."""
+    store, _, _ = oracle
+    enc = TextEncoder.load(None)
+    parts, pid = store.gt_parts(), store.gt_part_ids()
+    texts = ["cut with the sharp blade of the knife", "hold the knife by its handle"] + \
+        [p["description"] for p in parts[2:]] + ["background"]
+    info = [{"object": "knife", "part": "blade"}, {"object": "knife", "part": "handle"}] + \
+        [{"object": p["object"], "part": p["part"]} for p in parts[2:]] + [{"object": None, "part": None}]
+    emb = enc.encode(texts)
+    row = np.where(pid >= 0, pid, len(texts) - 1)  # part ids 0, 1, 2.. index the texts in this order
+    vis = enc.encode(["knife", "knife"] + [p["object"] for p in parts[2:]] + ["wall"])
+    meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
+            "field_variant": "oracle", "aff_texts": texts, "aff_info": info}
+    cache = FeatureCache.from_dense({"affordance": emb[row], "visual": vis[row]}, meta, rank=32)
+    eng = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0))
+    plain, handover = eng.run(["cut with the sharp blade", "give me the sharp blade"])
+    assert set(np.unique(pid[plain.selected])) == {0}                  # the threshold keeps the blade alone
+    np.testing.assert_array_equal(handover.selected, np.flatnonzero(pid == 1))
+    assert handover.regions[0].target.part == "knife handle"

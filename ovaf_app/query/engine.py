@@ -44,11 +44,11 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .intent import GRASP_AFFORDANCES, is_handover, names_a_thing
-from .regions import best_part, find_regions
+from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing
+from .regions import PART_MIN_POINTS, best_part, find_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
-from .result import QueryResult
+from .result import QueryResult, Region
 from .config import MIN_REGION_CELL_M, QueryConfig
 from .threshold import select
 
@@ -219,7 +219,9 @@ class QueryEngine:
         # the page cache keeps the file while memory allows, the process holds one block (DECISIONS.md).
         self._stream = cache.mapped and not small
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
-        self._parts = vocab.part_names(cache.meta, self.knowledge)  # description -> part name
+        described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
+        self._parts = {d: vocab.part_name(o, p) for d, (o, p) in described.items()}
+        self._objects = {d: o for d, (o, _) in described.items()}
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
     def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
@@ -409,21 +411,53 @@ class QueryEngine:
                 continue
             drop.append(r.point_indices[~keep])
             out += self._regions(s, np.sort(r.point_indices[keep]), threshold)
-        if not drop:
-            return selected, regions
-        selected = np.setdiff1d(selected, np.concatenate(drop), assume_unique=True)
-        out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
-        return selected, out[:self.max_regions]
+        if drop:
+            selected = np.setdiff1d(selected, np.concatenate(drop), assume_unique=True)
+            out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
+            regions = out[:self.max_regions]
+        if grasp and regions:
+            selected, regions[0] = self._handover_part(s, selected, threshold, regions[0], preferred)
+        return selected, regions
 
-    def _decoded(self, idx: np.ndarray) -> np.ndarray:
+    def _handover_part(self, s: np.ndarray, selected: np.ndarray, threshold: float, region: Region,
+                       grasping: np.ndarray) -> tuple[np.ndarray, Region]:
+        """A hand-over request's best region moved to its object's grasping part (intent.HANDOVER_REACH_M):
+        when the region decodes mostly to a part without a grasping affordance (a knife's blade), the cloud
+        points within reach of it that decode to a grasping part of the same object (the knife's handle) answer
+        instead, as the largest of their regions. Unchanged when there is no such part."""
+        entries = self._vocabulary()[0]
+        labels, counts = np.unique(self._decoded(region.point_indices), return_counts=True)
+        main = int(labels[np.argmax(counts)])
+        obj = self._objects.get(entries[main][1], "")
+        if main in grasping or not obj:
+            return selected, region
+        own = np.array([i for i in grasping if self._objects.get(entries[i][1], "") == obj], np.int64)
+        if own.size == 0:
+            return selected, region
+        xyz = self.cloud.xyz
+        p = xyz[region.point_indices]
+        lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
+        near = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1))
+        cand = near[np.isin(self._decoded(near, every_entry=True), own)]
+        if cand.size < PART_MIN_POINTS:
+            return selected, region
+        found = find_regions(xyz, s, cand, threshold, radius=self.region_cell, max_regions=self.max_regions,
+                             split_radius=self.region_split)
+        best = max(found, key=lambda r: len(r.point_indices))
+        selected = np.union1d(np.setdiff1d(selected, region.point_indices, assume_unique=True), best.point_indices)
+        return selected, best
+
+    def _decoded(self, idx: np.ndarray, every_entry: bool = False) -> np.ndarray:
         """(M,) vocabulary index of the entry whose description best matches each point's feature, among the
-        DECODE_CANDIDATES entries nearest the points' mean feature (argmax of the cosines; a row's norm and
-        quantisation scale, both positive, do not change it)."""
+        DECODE_CANDIDATES entries nearest the points' mean feature (among all with `every_entry`: points of
+        several things); argmax of the cosines, which a row's norm and quantisation scale, both positive, do not
+        change."""
         _, emb = self._vocabulary()
         if not emb or len(idx) == 0:
             return np.zeros(len(idx), np.int64)
         head, table = next(iter(emb.items()))
-        cand = np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64)
+        cand = (np.arange(len(table)) if every_entry else
+                np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64))
         table_t = np.ascontiguousarray(np.asarray(table, np.float32)[cand].T)
         out = np.empty(len(idx), np.int64)
         for a in range(0, len(idx), DECODE_BLOCK):

@@ -6,13 +6,16 @@ the part to act on.
 
 A hand-over request ("give me the knife", "hand me the scissors, please", "bring me a cup") is answered at a
 part a gripper holds: where a region's points decode to several parts (regions.best_part), only the parts with
-a grasping affordance (GRASP_AFFORDANCES: the knife's handle, not its blade) compete when the region has one.
+a grasping affordance (GRASP_AFFORDANCES: the knife's handle, not its blade) compete when the region has one,
+and a best region on another part of an object moves to that object's grasping part within HANDOVER_REACH_M
+of it (the threshold may have kept only the blade).
 """
 from __future__ import annotations
 
 import re
 
 GRASP_AFFORDANCES = frozenset({"hold", "grasp", "carry"})
+HANDOVER_REACH_M = 0.15  # how far around a hand-over's best region its object's grasping part is looked for
 _HANDOVER = re.compile(r"^(?:please\s+|(?:can|could|would|will)\s+you\s+)?(?:give|hand|bring|pass|fetch)\s+(?:me|us)\b",
                        re.IGNORECASE)
 

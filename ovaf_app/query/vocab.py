@@ -38,18 +38,23 @@ def part_name(obj: str | None, part: str | None) -> str:
     return p if not o or p.startswith(o) else f"{o} {p}"
 
 
-def part_names(meta: dict[str, Any], knowledge: Knowledge) -> dict[str, str]:
-    """Description -> part name, for every description whose (object, part) is known."""
-    out: dict[str, str] = {}
+def described_parts(meta: dict[str, Any], knowledge: Knowledge) -> dict[str, tuple[str, str]]:
+    """Description -> (object, part), for every description whose (object, part) is known."""
+    out: dict[str, tuple[str, str]] = {}
     for obj in knowledge.objects:
         for part in knowledge.parts(obj):
-            out.setdefault(knowledge.part_info(obj, part).description, part_name(obj, part))
+            out.setdefault(knowledge.part_info(obj, part).description, (obj, part))
     texts, info = meta.get("aff_texts"), meta.get("aff_info")
     if isinstance(texts, list) and isinstance(info, list) and len(info) == len(texts):
         for t, rec in zip(texts, info):  # the labels' own record wins over the knowledge's guess
             if isinstance(rec, dict) and rec.get("part") and isinstance(t, str):
-                out[t] = part_name(rec.get("object"), rec.get("part"))
+                out[t] = (str(rec.get("object") or ""), str(rec.get("part")))
     return out
+
+
+def part_names(meta: dict[str, Any], knowledge: Knowledge) -> dict[str, str]:
+    """Description -> part name, for every description whose (object, part) is known."""
+    return {d: part_name(o, p) for d, (o, p) in described_parts(meta, knowledge).items()}
 
 
 def vocabulary(meta: dict[str, Any], knowledge: Knowledge) -> list[tuple[str, str, str]]:
