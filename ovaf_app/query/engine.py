@@ -424,7 +424,8 @@ class QueryEngine:
         """A hand-over request's best region moved to its object's grasping part (intent.HANDOVER_REACH_M):
         when the region decodes mostly to a part without a grasping affordance (a knife's blade), the cloud
         points within reach of it that decode to a grasping part of the same object (the knife's handle) answer
-        instead, as the largest of their regions. Unchanged when there is no such part."""
+        instead, as the largest of their regions, first whatever its score mass (its points may lie below the
+        threshold). Unchanged when there is no such part."""
         entries = self._vocabulary()[0]
         labels, counts = np.unique(self._decoded(region.point_indices), return_counts=True)
         main = int(labels[np.argmax(counts)])
