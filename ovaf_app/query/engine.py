@@ -399,6 +399,8 @@ class QueryEngine:
         a hand-over request, whose grasping parts compete first, query/intent.py). A cut region's remaining
         points are parted into regions again (a cut can leave two handles of one cabinet apart); the regions
         are ranked by score mass again and the first `max_regions` kept."""
+        if not self._vocabulary()[1]:  # nothing to decode the points to: the regions stay as found
+            return selected, regions
         preferred = None
         if grasp:
             entries = self._vocabulary()[0]
