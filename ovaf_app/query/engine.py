@@ -201,7 +201,6 @@ class QueryEngine:
         self.views = FrameViews.from_records(store.frame_records)
         self.knowledge = Knowledge.load()
         self._coef_np = {h: hf.coef.numpy() for h, hf in cache.heads.items()}  # zero-copy views for gathers
-        self._scale_np = {h: hf.scale.numpy() for h, hf in cache.heads.items() if hf.scale is not None}
         # One or two instructions go through the compiled half-precision mat-vec (native/csrc/scores.cpp), which
         # reads the coefficients at memory speed; quantised rows (a prepared cache) go through its integer
         # mat-vec for any number. Half-precision batches, and builds without the kernels' vector paths, use
@@ -219,9 +218,7 @@ class QueryEngine:
         # the page cache keeps the file while memory allows, the process holds one block (DECISIONS.md).
         self._stream = cache.mapped and not small
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
-        described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
-        self._parts = {d: vocab.part_name(o, p) for d, (o, p) in described.items()}
-        self._objects = {d: o for d, (o, _) in described.items()}
+        self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
     def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
@@ -412,7 +409,7 @@ class QueryEngine:
                 out.append(r)
                 continue
             drop.append(r.point_indices[~keep])
-            out += self._regions(s, np.sort(r.point_indices[keep]), threshold)
+            out += self._regions(s, r.point_indices[keep], threshold)
         if drop:
             selected = np.setdiff1d(selected, np.concatenate(drop), assume_unique=True)
             out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
@@ -431,10 +428,10 @@ class QueryEngine:
         entries = self._vocabulary()[0]
         labels, counts = np.unique(self._decoded(region.point_indices), return_counts=True)
         main = int(labels[np.argmax(counts)])
-        obj = self._objects.get(entries[main][1], "")
+        obj = self._object_of(entries[main][1])
         if main in grasping or not obj:
             return selected, region
-        own = np.array([i for i in grasping if self._objects.get(entries[i][1], "") == obj], np.int64)
+        own = np.array([i for i in grasping if self._object_of(entries[i][1]) == obj], np.int64)
         if own.size == 0:
             return selected, region
         xyz = self.cloud.xyz
@@ -444,21 +441,22 @@ class QueryEngine:
         cand = near[np.isin(self._decoded(near, every_entry=True), own)]
         if cand.size < PART_MIN_POINTS:
             return selected, region
-        found = find_regions(xyz, s, cand, threshold, radius=self.region_cell, max_regions=self.max_regions,
-                             split_radius=self.region_split)
-        best = max(found, key=lambda r: len(r.point_indices))
+        best = max(self._regions(s, cand, threshold), key=lambda r: len(r.point_indices))
         selected = np.union1d(np.setdiff1d(selected, region.point_indices, assume_unique=True), best.point_indices)
         return selected, best
+
+    def _object_of(self, description: str) -> str:
+        """The object a vocabulary description was written for ("" when unknown)."""
+        return self._described.get(description, ("", ""))[0]
 
     def _decoded(self, idx: np.ndarray, every_entry: bool = False) -> np.ndarray:
         """(M,) vocabulary index of the entry whose description best matches each point's feature, among the
         DECODE_CANDIDATES entries nearest the points' mean feature (among all with `every_entry`: points of
         several things); argmax of the cosines, which a row's norm and quantisation scale, both positive, do not
         change."""
-        _, emb = self._vocabulary()
-        if not emb or len(idx) == 0:
-            return np.zeros(len(idx), np.int64)
-        head, table = next(iter(emb.items()))
+        if len(idx) == 0:
+            return np.zeros(0, np.int64)
+        head, table = next(iter(self._vocabulary()[1].items()))  # callers check that there is a table
         cand = (np.arange(len(table)) if every_entry else
                 np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64))
         table_t = np.ascontiguousarray(np.asarray(table, np.float32)[cand].T)
@@ -519,10 +517,7 @@ class QueryEngine:
         head, table_k = next(iter(emb.items()))
         if len(idx) > 4096:  # a region's mean feature: a spread sample is enough
             idx = idx[np.linspace(0, len(idx) - 1, 4096).astype(np.int64)]
-        c = self._coef_np[head][idx].astype(np.float32)
-        if head in self._scale_np:
-            c *= self._scale_np[head][idx][:, None]
-        c = c.mean(0)
+        c = self.cache.heads[head].rows(idx).numpy().mean(0)
         sims = table_k @ (c / max(float(np.linalg.norm(c)), 1e-12))
         order = np.argsort(-sims)[: max(1, int(k))]
         return [(int(i), entries[i][1], float(sims[i])) for i in order]
@@ -534,7 +529,8 @@ class QueryEngine:
         if not best:
             return "", "exclude", ""
         aff, desc, sf3d = self._vocabulary()[0][best[0][0]]
-        return aff, sf3d, self._parts.get(desc, "")
+        known = self._described.get(desc)
+        return aff, sf3d, vocab.part_name(*known) if known else ""
 
 
 def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:

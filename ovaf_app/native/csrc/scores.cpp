@@ -390,9 +390,6 @@ void range_min_max(const float* s, int64_t a, int64_t b, float& lo_out, float& h
   hi_out = hi;
 }
 
-// Counts of s[a, b) into h (4 interleaved sub-histograms of `bins` + 1 entries: scores cluster, so consecutive
-// points often hit the same bin, and one counter array would serialise on that store-to-load dependency; entry
-// `bins` collects non-finite scores).
 // The increments for N bin indices, spread over the 4 sub-histograms in turn.
 template <int N>
 inline void count_lanes(const int32_t* idx, int64_t* h, int64_t stride) {
@@ -404,6 +401,9 @@ inline void count_lanes(const int32_t* idx, int64_t* h, int64_t stride) {
   }
 }
 
+// Counts of s[a, b) into h (4 interleaved sub-histograms of `bins` + 1 entries: scores cluster, so consecutive
+// points often hit the same bin, and one counter array would serialise on that store-to-load dependency; entry
+// `bins` collects non-finite scores).
 void range_counts(const float* s, int64_t a, int64_t b, float lo, float scale, int64_t bins, int64_t* h) {
   const int64_t last = bins - 1, stride = bins + 1;
   auto bin = [&](float v) -> int64_t {
