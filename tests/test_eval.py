@@ -254,6 +254,7 @@ def test_layout_seeds_are_trained_scored_and_summarised_beside_the_dev_table(tmp
     assert rep["summary"]["full"]["mIoU_std"] == pytest.approx(np.std(full))
     assert rep["summary"]["fusion"]["n"] == 2 and "target_accuracy_mean" in rep["summary"]["full"]
     assert rep["summary"]["no_part_cut"]["n"] == 2  # the part cut's ablation is reported on test seeds
+    assert rep["summary"]["weak_regions_kept"]["n"] == 2  # ... and the weak-region rule's
     assert rep["lead_over_fusion"]["per_seed"] == pytest.approx([a - b for a, b in zip(full, fus)])
     report = {"scenes": [{"scene": "oracle", "methods": {"full": rep["per_seed"][0]["methods"]["full"]},
                           "test_seeds": rep}]}

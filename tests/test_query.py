@@ -23,7 +23,7 @@ from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.intent import is_handover, names_a_thing
-from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions
+from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions, strong_regions
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
 from ovaf_app.scene.ply import read_ply
@@ -626,6 +626,32 @@ def test_best_part_keeps_the_decoded_part_with_the_highest_mean_score():
     tie = best_part(np.repeat([5, 2], 30), np.full(60, 0.5))
     np.testing.assert_array_equal(tie, np.repeat([5, 2], 30) == 2)  # ties: the lower label
     assert best_part(np.zeros(0, np.int64), np.zeros(0)) is None
+
+
+def test_weak_regions_leave_the_answer_by_mean_score_excess():
+    """A door panel just above the threshold outweighs its handle in score mass; by mean excess the handle
+    stands out and the panel leaves. Two burners of about the same excess both stay; a speck of a few points
+    is not the reference."""
+    rng = np.random.default_rng(1)
+    g = np.stack(np.meshgrid(np.arange(60), np.arange(40)), -1).reshape(-1, 2) * 0.01
+    panel = np.c_[g, np.zeros(len(g))]
+    handle = np.c_[np.stack(np.meshgrid(np.arange(12), np.arange(3)), -1).reshape(-1, 2) * 0.01, np.zeros(36)] + [0.8, 0, 0]
+    burner = np.c_[np.stack(np.meshgrid(np.arange(8), np.arange(8)), -1).reshape(-1, 2) * 0.01, np.zeros(64)]
+    speck = np.c_[np.arange(6) * 0.01, np.zeros((6, 2))] + [0, 1.0, 0]
+    xyz = np.concatenate([panel, handle, burner + [0, 0.6, 0], burner + [0.2, 0.6, 0], speck])
+    n = [len(panel), len(handle), 64, 64, 6]
+    level = [0.52, 0.60, 0.595, 0.59, 0.9]                 # threshold 0.5
+    scores = np.concatenate([rng.normal(v, 0.002, k) for v, k in zip(level, n)]).astype(np.float32)
+    regions = find_regions(xyz, scores, np.arange(len(xyz)), 0.5, radius=0.015)
+    assert len(regions) == 5 and len(regions[0].point_indices) == n[0]  # the panel first by mass
+    kept = strong_regions(regions, 0.5)
+    assert sorted(len(r.point_indices) for r in kept) == [6, 36, 64, 64]
+    assert [r.score for r in kept] == sorted((r.score for r in kept), reverse=True)  # order kept
+    assert len(strong_regions(regions, 0.0)) == 5 and strong_regions(regions[:1], 0.9) == regions[:1]
+    # Without the handle and burners, the panel is the best of the regions that are large enough: it stays.
+    assert [len(r.point_indices) for r in strong_regions([regions[0], regions[-1]], 0.5)] == [n[0], 6]
+    with pytest.raises(OvafError, match="weak_region_share"):
+        QueryConfig(weak_region_share=1.5)
 
 
 def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):

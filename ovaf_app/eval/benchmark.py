@@ -9,8 +9,10 @@ query/engine.py).
 The query engine's parts are ablated too: the full field without the observations ("field_only": the
 trained field alone), and the full field, the field alone and the fusion baseline without the segment prior
 ("no_segment_prior", "field_only_no_segment_prior", "fusion_no_segment_prior"; fusion without it, and without
-the engine's cut of regions to their best decoded part, is the baseline exactly as ConceptFusion/OpenScene-style
-methods publish it), and the full field without that cut ("no_part_cut", query/regions.py best_part). The lead over the fusion baseline is
+the engine's cut of regions to their best decoded part and its weak-region rule, is the baseline exactly as
+ConceptFusion/OpenScene-style methods publish it), the full field without that cut ("no_part_cut",
+query/regions.py best_part) and with every region kept ("weak_regions_kept", regions.strong_regions). The
+lead over the fusion baseline is
 reported four ways (FUSION_GAPS): against the baseline as published, and against it given our segment prior.
 
 With `seeds` > 1 the full field is also trained with seeds 1..seeds-1 and the spread is reported (one
@@ -23,8 +25,8 @@ level.
 
 Protocol (scene/synthetic: DEV_SEEDS, TEST_SEEDS): the tables per method are on dev layout seed 0, the
 sample scene; every family is also generated, labelled, trained and scored on its test layout seeds
-(run_layout_seeds: the full field with and without the part cut, and the fusion baseline with and without
-the segment prior), and each
+(run_layout_seeds: the full field, without the part cut and with weak regions kept, and the fusion
+baseline with and without the segment prior), and each
 scene's report gets "test_seeds" with per-seed figures, their mean and spread and the lead over the
 baseline as published. Those seeds are never tuned on; `test_seeds` refuses dev seeds.
 
@@ -53,8 +55,11 @@ ENGINE_ABLATIONS = {"field_only": ("full", {"observed_weight": 0.0}),
                     "no_segment_prior": ("full", {"segment_alpha": 0.0}),
                     "field_only_no_segment_prior": ("full", {"observed_weight": 0.0, "segment_alpha": 0.0}),
                     "no_part_cut": ("full", {"refine_parts": False}),
-                    "fusion_no_segment_prior": ("fusion", {"segment_alpha": 0.0, "refine_parts": False})}
-METHODS = (VARIANTS.names() + ("field_only", "no_segment_prior", "field_only_no_segment_prior", "no_part_cut")
+                    "weak_regions_kept": ("full", {"weak_region_share": 0.0}),
+                    "fusion_no_segment_prior": ("fusion", {"segment_alpha": 0.0, "refine_parts": False,
+                                                           "weak_region_share": 0.0})}
+METHODS = (VARIANTS.names() + ("field_only", "no_segment_prior", "field_only_no_segment_prior", "no_part_cut",
+                               "weak_regions_kept")
            + BASELINES + ("fusion_no_segment_prior",))
 # The lead over the fusion baseline, four ways: (name, method, baseline). The baseline as the issue and the
 # published methods define it has no segment prior; giving it our engine's prior is the stricter comparison.
@@ -67,7 +72,7 @@ FUSION_GAPS = (
 CURVE_METHODS = ("full", "fusion", "fusion_no_segment_prior")  # the robustness curve's columns
 MAX_SEEDS = 10
 # Methods evaluated on every test layout seed, and the metrics summarised over those seeds.
-TEST_METHODS = ("full", "no_part_cut", "fusion", "fusion_no_segment_prior")
+TEST_METHODS = ("full", "no_part_cut", "weak_regions_kept", "fusion", "fusion_no_segment_prior")
 TEST_METRICS = ("mIoU", "mPrec", "mRec", "accuracy", "target_accuracy")
 NOISE_LEVELS = (0.0, 0.5, 1.0, 1.5, 2.0)
 QUICK_NOISE_LEVELS = (0.0, 1.0, 2.0)
@@ -79,6 +84,7 @@ METHOD_NAMES = {
     "fusion_no_segment_prior": "2D-to-3D fusion (as published)",
     "field_only_no_segment_prior": "OVA field alone, no segment prior",
     "no_part_cut": "OVA field, regions not cut to parts",
+    "weak_regions_kept": "OVA field, weak regions kept",
 }
 
 

@@ -19,8 +19,8 @@ def layout_seed_table(report: dict[str, Any]) -> list[str]:
     lines = ["## Test layout seeds (never tuned on)", "",
              "Mean ± std over layouts the method was never tuned on (the table above is dev layout seed 0). "
              "Lead: full field minus the 2D-to-3D fusion baseline as published, per layout.", "",
-             "| scene | seeds | full mIoU | full Acc. | full Grasp | no part cut mIoU | fusion (as published) mIoU | "
-             "fusion Acc. | lead (mIoU) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| scene | seeds | full mIoU | full Acc. | full Grasp | no part cut mIoU | weak regions kept mIoU | "
+             "fusion (as published) mIoU | fusion Acc. | lead (mIoU) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def cell(summ: dict, key: str, fmt: str) -> str:
         return (f"{summ[key + '_mean']:{fmt}} ± {summ[key + '_std']:{fmt}}" if key + "_mean" in summ else "-")
@@ -29,10 +29,11 @@ def layout_seed_table(report: dict[str, Any]) -> list[str]:
         t = s["test_seeds"]
         full, fus = t["summary"].get("full", {}), t["summary"].get("fusion_no_segment_prior", {})
         uncut = t["summary"].get("no_part_cut", {})
+        weak = t["summary"].get("weak_regions_kept", {})
         lead = t["lead_over_fusion"]
         lines.append(f"| {s['scene']} | {', '.join(map(str, t['seeds']))} | {cell(full, 'mIoU', '.1f')} | "
                      f"{cell(full, 'accuracy', '.2f')} | {cell(full, 'target_accuracy', '.2f')} | "
-                     f"{cell(uncut, 'mIoU', '.1f')} | {cell(fus, 'mIoU', '.1f')} | {cell(fus, 'accuracy', '.2f')} | "
+                     f"{cell(uncut, 'mIoU', '.1f')} | {cell(weak, 'mIoU', '.1f')} | {cell(fus, 'mIoU', '.1f')} | {cell(fus, 'accuracy', '.2f')} | "
                      f"{lead['mean']:+.1f} ± {lead['std']:.1f} |")
     return lines + [""]
 

@@ -41,11 +41,16 @@ class QueryConfig:
     to (the field's vocabulary), the one with the highest mean score (query/regions.py best_part), so "open a
     drawer" answers with the handle, not the handle and the front around it; false keeps every point above the
     threshold."""
+    weak_region_share: float = 0.5
+    """A region of an automatic selection whose mean score excess over the threshold is below this share of
+    the best region's leaves the answer (query/regions.py strong_regions): a door panel just above the
+    threshold, beside the handle the instruction names. In 0..1 (0 keeps every region); hand-over requests
+    keep every region (their grasping part may score below the part beside it)."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
     def __post_init__(self) -> None:
-        for name in ("segment_alpha", "observed_weight"):
+        for name in ("segment_alpha", "observed_weight", "weak_region_share"):
             v = getattr(self, name)
             if not 0.0 <= float(v) <= 1.0:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")

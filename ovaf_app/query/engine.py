@@ -21,7 +21,8 @@ Label noise averages out within a surface patch while a handle, cut from its doo
 keeps its own feature. Queries cost nothing extra.
 
 Parts (per query): each region of an automatic selection is cut to its best part (regions.best_part), the
-part being the vocabulary entry a point's feature decodes to (QueryConfig.refine_parts).
+part being the vocabulary entry a point's feature decodes to (QueryConfig.refine_parts); then regions whose
+mean score excess is well below the best region's leave the answer (regions.strong_regions).
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing
-from .regions import PART_MIN_POINTS, best_part, find_regions
+from .regions import PART_MIN_POINTS, best_part, find_regions, strong_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
@@ -362,9 +363,11 @@ class QueryEngine:
                 sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
             regions = self._regions(s, sel.indices, sel.threshold)
-            if self.config.refine_parts and sel.mode in ("auto", "fallback") and not names_a_thing(text):
-                sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions,
-                                                          grasp=is_handover(text))
+            automatic, grasp = sel.mode in ("auto", "fallback"), is_handover(text)
+            if self.config.refine_parts and automatic and not names_a_thing(text):
+                sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions, grasp=grasp)
+            if automatic and not grasp:
+                sel.indices, regions = self._strong_regions(sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -389,6 +392,15 @@ class QueryEngine:
     def _regions(self, s: np.ndarray, selected: np.ndarray, threshold: float) -> list:
         return find_regions(self.cloud.xyz, s, selected, threshold, radius=self.region_cell,
                             max_regions=self.max_regions, split_radius=self.region_split)
+
+    def _strong_regions(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) without the weak regions (regions.strong_regions, QueryConfig.weak_region_share)."""
+        kept = strong_regions(regions, float(self.config.weak_region_share))
+        if len(kept) == len(regions):
+            return selected, regions
+        ids = {id(r) for r in kept}
+        weak = np.concatenate([r.point_indices for r in regions if id(r) not in ids])
+        return np.setdiff1d(selected, weak, assume_unique=True), kept
 
     def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
                       grasp: bool = False) -> tuple[np.ndarray, list]:

@@ -15,6 +15,12 @@ than the histogram threshold can resolve (a drawer's handle and its front, a cab
 Given the part each point's feature decodes to (the engine names it from the field's vocabulary), the region
 keeps the decoded part with the highest mean score among those of PART_MIN_POINTS points or more; the other
 points leave the selection.
+
+Weak regions (`strong_regions`): the threshold sits at one valley of the whole cloud's histogram, so a large
+surface scoring just above it (a door panel, a wall) can join the part the instruction names (the door's
+handle, the light switch beside it) and outweigh it in score mass. A region whose mean score excess over the
+threshold is below a share of the best mean excess (among regions of PART_MIN_POINTS points or more) leaves
+the answer: by that mean the handle stands out, where by mass the panel does.
 """
 from __future__ import annotations
 
@@ -179,3 +185,15 @@ def best_part(parts: np.ndarray, scores: np.ndarray, min_points: int = PART_MIN_
     best = int(np.flatnonzero(ok)[np.argmax(mean[ok])])
     keep = inv == best
     return None if keep.all() else keep
+
+
+def strong_regions(regions: list[Region], share: float, min_points: int = PART_MIN_POINTS) -> list[Region]:
+    """The regions (order kept) whose mean score excess (score mass / points) is at least `share` times the
+    highest among those of `min_points` points or more (of all regions when none is that large); every region
+    when `share` <= 0 or there are fewer than two."""
+    if share <= 0 or len(regions) < 2:
+        return list(regions)
+    mean = np.array([r.score / max(len(r.point_indices), 1) for r in regions])
+    big = np.array([len(r.point_indices) >= min_points for r in regions])
+    ref = float(mean[big].max() if big.any() else mean.max())
+    return [r for r, m in zip(regions, mean) if m >= share * ref]
