@@ -654,6 +654,44 @@ def test_weak_regions_leave_the_answer_by_mean_score_excess():
         QueryConfig(weak_region_share=1.5)
 
 
+def _designed_cosines(store, text: str, cos: np.ndarray) -> FeatureCache:
+    """A cache whose features have exactly cosine `cos` (N,) with `text`'s embedding (both heads)."""
+    enc = TextEncoder.load(None)
+    q = enc.encode([text])[0]
+    q = q / np.linalg.norm(q)
+    e = np.random.default_rng(0).normal(size=len(q))
+    e -= (e @ q) * q
+    e /= np.linalg.norm(e)
+    f = (cos[:, None] * q + np.sqrt(1 - cos ** 2)[:, None] * e).astype(np.float32)
+    meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
+            "field_variant": "oracle", "aff_texts": [p["description"] for p in store.gt_parts()]}
+    return FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=8)
+
+
+def test_engine_drops_a_weak_door_region_beside_a_strong_handle(oracle):
+    """Fridge door cosines 0.45-0.60 and its handle's 0.60-0.72 form one bump above the background: the
+    threshold takes both as two regions, the door first by mass; the weak-region rule leaves the handle."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(0)
+    cos = np.where(pid == 0, rng.uniform(0.45, 0.60, len(pid)),
+                   np.where(pid == 1, rng.uniform(0.60, 0.72, len(pid)), rng.uniform(0.0, 0.3, len(pid))))
+    for text, handover in (("pull the handle of the refrigerator", False), ("give me the refrigerator handle", True)):
+        cache = _designed_cosines(store, text, cos)
+        got = {}
+        for share in (0.0, 0.5):
+            cfg = QueryConfig(segment_alpha=0, refine_parts=False, weak_region_share=share)
+            got[share] = QueryEngine.from_cache(store, cache, cfg).run([text])[0]
+            assert got[share].mode == "auto"
+        kept, dropped = got[0.0], got[0.5]
+        assert set(np.unique(pid[kept.selected])) == {0, 1} and len(kept.regions) == 2
+        if handover:  # a hand-over keeps every region
+            np.testing.assert_array_equal(dropped.selected, kept.selected)
+        else:
+            np.testing.assert_array_equal(dropped.selected, np.flatnonzero(pid == 1))
+            assert len(dropped.regions) == 1 and set(np.unique(pid[dropped.regions[0].point_indices])) == {1}
+
+
 def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):
     """A fridge door and handle whose features blend (each 0.8 of the other's description embedding): the
     automatic threshold takes both in one region, and the decoded parts cut it to the handle."""
