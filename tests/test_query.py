@@ -654,23 +654,28 @@ def test_weak_regions_leave_the_answer_by_mean_score_excess():
         QueryConfig(weak_region_share=1.5)
 
 
-def _designed_cosines(store, text: str, cos: np.ndarray) -> FeatureCache:
-    """A cache whose features have exactly cosine `cos` (N,) with `text`'s embedding (both heads)."""
+def _designed_cosines(store, text: str, cos: np.ndarray, descriptions: list[str] | None = None) -> FeatureCache:
+    """A cache whose features have exactly cosine `cos` (N,) with `text`'s embedding (both heads), the rest of
+    each feature along its part's description (`descriptions` per part id, default the labels'), so each part
+    decodes to that description."""
     enc = TextEncoder.load(None)
     q = enc.encode([text])[0]
     q = q / np.linalg.norm(q)
-    e = np.random.default_rng(0).normal(size=len(q))
-    e -= (e @ q) * q
-    e /= np.linalg.norm(e)
+    pid = store.gt_part_ids()
+    descriptions = descriptions or [p["description"] for p in store.gt_parts()]
+    own = enc.encode(descriptions + ["a plain wall"])[np.where(pid >= 0, pid, -1)]
+    e = own - (own @ q)[:, None] * q
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
     f = (cos[:, None] * q + np.sqrt(1 - cos ** 2)[:, None] * e).astype(np.float32)
     meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
-            "field_variant": "oracle", "aff_texts": [p["description"] for p in store.gt_parts()]}
-    return FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=8)
+            "field_variant": "oracle", "aff_texts": list(dict.fromkeys(descriptions))}
+    return FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=16)
 
 
 def test_engine_drops_a_weak_door_region_beside_a_strong_handle(oracle):
     """Fridge door cosines 0.45-0.60 and its handle's 0.60-0.72 form one bump above the background: the
-    threshold takes both as two regions, the door first by mass; the weak-region rule leaves the handle."""
+    threshold takes both as two regions, the door first by mass; the weak-region rule leaves the handle.
+    A weak region that is the same part as a strong one (another instance) stays."""
     store, _, _ = oracle
     pid = store.gt_part_ids()
     rng = np.random.default_rng(0)
@@ -690,6 +695,15 @@ def test_engine_drops_a_weak_door_region_beside_a_strong_handle(oracle):
         else:
             np.testing.assert_array_equal(dropped.selected, np.flatnonzero(pid == 1))
             assert len(dropped.regions) == 1 and set(np.unique(pid[dropped.regions[0].point_indices])) == {1}
+    # The door's features along the handle's description, as a second handle's would be: a weaker instance
+    # of the same part, kept.
+    text = "pull the handle of the refrigerator"
+    desc = [p["description"] for p in store.gt_parts()]
+    desc[0] = desc[1]
+    eng = QueryEngine.from_cache(store, _designed_cosines(store, text, cos, desc),
+                                 QueryConfig(segment_alpha=0, refine_parts=False))
+    both = eng.run([text])[0]
+    assert set(np.unique(pid[both.selected])) == {0, 1} and len(both.regions) == 2
 
 
 def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):

@@ -43,9 +43,10 @@ class QueryConfig:
     threshold."""
     weak_region_share: float = 0.5
     """A region of an automatic selection whose mean score excess over the threshold is below this share of
-    the best region's leaves the answer (query/regions.py strong_regions): a door panel just above the
-    threshold, beside the handle the instruction names. In 0..1 (0 keeps every region); hand-over requests
-    keep every region (their grasping part may score below the part beside it)."""
+    the best region's leaves the answer (query/regions.py strong_regions) unless it names the same (object,
+    part) as a strong region (another instance of the answer): a door panel just above the threshold, beside
+    the handle the instruction names. In 0..1 (0 keeps every region); hand-over requests keep every region
+    (their grasping part may score below the part beside it)."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 

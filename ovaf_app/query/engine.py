@@ -394,13 +394,27 @@ class QueryEngine:
                             max_regions=self.max_regions, split_radius=self.region_split)
 
     def _strong_regions(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
-        """(selection, regions) without the weak regions (regions.strong_regions, QueryConfig.weak_region_share)."""
-        kept = strong_regions(regions, float(self.config.weak_region_share))
+        """(selection, regions) without the weak regions (regions.strong_regions, QueryConfig.weak_region_share)
+        that are another part than every strong one: a weak region naming the same (object, part) as a strong
+        one is another instance of the answer (a drawer handle in the next room), and stays."""
+        strong = strong_regions(regions, float(self.config.weak_region_share))
+        if len(strong) == len(regions) or not self._vocabulary()[1]:
+            return selected, regions
+        ids = {id(r) for r in strong}
+        names = {self._part_of(r.point_indices) for r in strong}
+        kept = [r for r in regions if id(r) in ids or self._part_of(r.point_indices) in names]
         if len(kept) == len(regions):
             return selected, regions
         ids = {id(r) for r in kept}
         weak = np.concatenate([r.point_indices for r in regions if id(r) not in ids])
         return np.setdiff1d(selected, weak, assume_unique=True), kept
+
+    def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
+        """(object, part) the entry best matching the mean feature at idx was written for; its description
+        when the vocabulary does not say."""
+        best = self._ranked(idx, 1)
+        desc = best[0][1] if best else ""
+        return self._described.get(desc) or desc
 
     def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
                       grasp: bool = False) -> tuple[np.ndarray, list]:

@@ -19,8 +19,9 @@ points leave the selection.
 Weak regions (`strong_regions`): the threshold sits at one valley of the whole cloud's histogram, so a large
 surface scoring just above it (a door panel, a wall) can join the part the instruction names (the door's
 handle, the light switch beside it) and outweigh it in score mass. A region whose mean score excess over the
-threshold is below a share of the best mean excess (among regions of PART_MIN_POINTS points or more) leaves
-the answer: by that mean the handle stands out, where by mass the panel does.
+threshold is below a share of the best mean excess (among regions of PART_MIN_POINTS points or more) is weak:
+by that mean the handle stands out, where by mass the panel does. The engine drops a weak region unless it is
+the same part as a strong one (another instance of the answer, scored lower in another room).
 """
 from __future__ import annotations
 
