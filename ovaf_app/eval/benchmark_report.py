@@ -33,7 +33,8 @@ def layout_seed_table(report: dict[str, Any]) -> list[str]:
         lead = t["lead_over_fusion"]
         lines.append(f"| {s['scene']} | {', '.join(map(str, t['seeds']))} | {cell(full, 'mIoU', '.1f')} | "
                      f"{cell(full, 'accuracy', '.2f')} | {cell(full, 'target_accuracy', '.2f')} | "
-                     f"{cell(uncut, 'mIoU', '.1f')} | {cell(weak, 'mIoU', '.1f')} | {cell(fus, 'mIoU', '.1f')} | {cell(fus, 'accuracy', '.2f')} | "
+                     f"{cell(uncut, 'mIoU', '.1f')} | {cell(weak, 'mIoU', '.1f')} | "
+                     f"{cell(fus, 'mIoU', '.1f')} | {cell(fus, 'accuracy', '.2f')} | "
                      f"{lead['mean']:+.1f} ± {lead['std']:.1f} |")
     return lines + [""]
 

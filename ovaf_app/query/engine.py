@@ -396,18 +396,19 @@ class QueryEngine:
     def _strong_regions(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
         """(selection, regions) without the weak regions (regions.strong_regions, QueryConfig.weak_region_share)
         that are another part than every strong one: a weak region naming the same (object, part) as a strong
-        one is another instance of the answer (a drawer handle in the next room), and stays."""
+        one is another instance of the answer (a drawer handle in the next room), and stays. Without a
+        vocabulary to name them, every region stays."""
         strong = strong_regions(regions, float(self.config.weak_region_share))
         if len(strong) == len(regions) or not self._vocabulary()[1]:
             return selected, regions
         ids = {id(r) for r in strong}
         names = {self._part_of(r.point_indices) for r in strong}
-        kept = [r for r in regions if id(r) in ids or self._part_of(r.point_indices) in names]
-        if len(kept) == len(regions):
+        weak = [r for r in regions if id(r) not in ids and self._part_of(r.point_indices) not in names]
+        if not weak:
             return selected, regions
-        ids = {id(r) for r in kept}
-        weak = np.concatenate([r.point_indices for r in regions if id(r) not in ids])
-        return np.setdiff1d(selected, weak, assume_unique=True), kept
+        gone = {id(r) for r in weak}
+        drop = np.concatenate([r.point_indices for r in weak])
+        return np.setdiff1d(selected, drop, assume_unique=True), [r for r in regions if id(r) not in gone]
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
