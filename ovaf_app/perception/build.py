@@ -56,6 +56,8 @@ class BuildConfig:
     seed: int = 0
     halo_share: float = 0.5          # perception/refine.py: a label owns a segment at this vote share; 0 = off
     halo_min_owned: int = 20         # samples on owned segments that make a label's other samples halo
+    halo_link_voxels: float = 3.0    # halo = samples chained to the label's owned ones at most this many voxels
+    #                                  apart (another instance lies apart and stays); 0: all off-segment samples
 
     def for_cloud(self, n_cloud: int) -> "BuildConfig":
         """These settings for a scene cloud of `n_cloud` points: target_points scaled by n_cloud /
@@ -79,6 +81,9 @@ class BuildConfig:
             raise OvafError(f"build config: reference_cloud must be >= 0, got {cfg.reference_cloud}")
         if not 0.0 <= cfg.halo_share <= 1.0 or cfg.halo_min_owned < 1:
             raise OvafError("build config: halo_share must be in 0..1 and halo_min_owned >= 1")
+        if not (math.isfinite(cfg.halo_link_voxels) and cfg.halo_link_voxels >= 0):
+            raise OvafError(f"build config: halo_link_voxels must be a finite number >= 0, got "
+                            f"{cfg.halo_link_voxels}")
         return cfg
 
 

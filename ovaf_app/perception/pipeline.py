@@ -216,7 +216,7 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     try:
         ls = build_labelset((store.load_frame(i) for i in positions), lab, text, n,
                             build_cfg.for_cloud(len(store.cloud())), meta, on_frame)
-        ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned)
+        ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned, build_cfg.halo_link_voxels)
         ls.meta["seconds"] = round(time.perf_counter() - t0, 3)
         if rec is not None:
             rec.log_labels(ls)

@@ -6,8 +6,10 @@ field or a fusion learns that halo. The scene's segments (scene/segments.py: sup
 edges and gaps) tell the surfaces apart. Each labelled cloud point votes for its most frequent label; a label
 *owns* a segment when it is the vote of at least `share` of the segment's labelled points. A label that owns
 segments holding at least `min_owned` of its samples is anchored: its samples on segments it does not own are
-halo and are dropped. A label that owns no segment (a part smaller than its segment: the light switch inside
-the wall's segment) keeps every sample. Background samples are never dropped.
+halo and are dropped when a chain of its samples, each a few voxels from the next, joins them to its samples
+on owned segments: a halo rings its part, while another instance lies apart (the third burner of a hob
+whose segment the stove top shares) and keeps its samples. A label that owns no segment (a part smaller
+than its segment: the light switch inside the wall's segment) keeps every sample. Background samples are never dropped.
 """
 from __future__ import annotations
 
@@ -57,13 +59,19 @@ def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, sha
 
 
 def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: float,
-              min_owned: int) -> tuple[LabelSet, dict[str, Any]]:
-    """`labels` without the region samples of anchored labels on segments they do not own, and counts."""
+              min_owned: int, link: float = 0.0) -> tuple[LabelSet, dict[str, Any]]:
+    """`labels` without the region samples of anchored labels on segments they do not own, and counts.
+
+    link: metres; a sample is halo only when a chain of its label's samples, each within `link` of the next,
+    joins it to the label's samples on owned segments (0: every such sample in the scene is halo).
+    """
     aff = labels.aff_id.astype(np.int64)
     owned = owned_samples(point, aff, segment, share)
     anchored = np.bincount(aff[owned], minlength=len(labels.aff_texts)) >= int(min_owned)
     anchored[BACKGROUND_ID] = False
     drop = (point >= 0) & ~owned & anchored[aff]
+    if link > 0 and drop.any():
+        drop &= _connected_to_owned(labels.xyz, aff, owned, drop, link)
     stats = {"dropped": int(drop.sum()), "region_samples": int((aff != BACKGROUND_ID).sum()),
              "anchored_labels": int(anchored.sum())}
     if not drop.any():
@@ -71,14 +79,43 @@ def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: f
     return labels.rows(~drop), stats
 
 
-def refine_labels(store, labels: LabelSet, share: float, min_owned: int) -> LabelSet:
-    """drop_halo against `store`'s cloud and cached segments; the counts go into labels.meta["halo"]."""
+def _connected_to_owned(xyz: np.ndarray, label: np.ndarray, owned: np.ndarray, candidate: np.ndarray,
+                link: float) -> np.ndarray:
+    """(n,) bool: candidate samples connected to a sample of the same label on a segment it owns, through
+    that label's samples no farther apart than `link` (a halo rings its part; another instance lies apart)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(label), bool)
+    for lab in np.unique(label[candidate]):
+        rows = np.flatnonzero((label == lab) & (candidate | owned))
+        # samples merged per cell of half the link (a node at their mean), nodes within `link` joined
+        cell = np.floor(xyz[rows] / (0.5 * link)).astype(np.int64)
+        node = np.unique(cell, axis=0, return_inverse=True)[1].reshape(-1)
+        m = int(node.max()) + 1
+        centres = np.zeros((m, 3))
+        np.add.at(centres, node, xyz[rows])
+        centres /= np.bincount(node, minlength=m)[:, None]
+        pairs = cKDTree(centres).query_pairs(link, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+        _, comp = connected_components(graph, directed=False)
+        anchored = np.zeros(int(comp.max()) + 1, bool)
+        anchored[comp[node[owned[rows]]]] = True
+        hit = candidate[rows] & anchored[comp[node]]
+        out[rows[hit]] = True
+    return out
+
+
+def refine_labels(store, labels: LabelSet, share: float, min_owned: int, link_voxels: float = 0.0) -> LabelSet:
+    """drop_halo against `store`'s cloud and cached segments (halo chains `link_voxels` of its voxels); the
+    counts go into labels.meta["halo"]."""
     from ..scene.segments import ensure_segments
 
     if share <= 0 or len(labels) == 0:
         return labels
     cloud = store.cloud()
     point = cloud_indices(cloud.xyz, labels.xyz, MATCH_VOXELS * store.voxel)
-    out, stats = drop_halo(labels, point, ensure_segments(store), share, min_owned)
+    out, stats = drop_halo(labels, point, ensure_segments(store), share, min_owned, link_voxels * store.voxel)
     out.meta = {**labels.meta, "halo": stats}
     return out
