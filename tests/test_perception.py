@@ -413,26 +413,27 @@ def test_halo_samples_of_a_label_off_its_own_segments_are_dropped():
 
 
 def test_halo_is_only_near_the_part_another_instance_stays():
-    """A handle owns its own segment (points 0-9 at x 0-0.09 m). Its door's segment (points 10-209) holds 30
-    halo samples around it (x 0.10-0.13) and a second handle's 30 samples 1 m away, too few to own the door's
-    segment. Anywhere-halo drops both; chained at 3 cm only the ring goes and the second instance stays."""
+    """A handle owns its own segment (points 0-9 at x 0-0.09 m). Its door's segment (points 10-239) holds 30
+    halo samples around it (x 0.10-0.13), a second handle's 30 samples 1 m away and, 2 m away, 30 stray
+    handle samples on points the door's samples outvote; the handle's votes are too few to own the door's
+    segment. Anywhere-halo drops all 90; chained at 3 cm the ring and the strays go, the second handle stays."""
     from ovaf_app.perception.refine import drop_halo
 
-    segment = np.r_[np.zeros(10), np.ones(200)].astype(np.int32)
+    segment = np.r_[np.zeros(10), np.ones(230)].astype(np.int32)
     x = np.r_[np.arange(10) * 0.01, 0.10 + np.arange(30) * 0.001, 1.0 + np.arange(30) * 0.001,
-              0.4 + np.arange(140) * 0.002]
-    label = np.r_[np.ones(70), np.full(140, 2)].astype(np.int32)  # 1 = handle, 2 = door
-    point = np.arange(210, dtype=np.int64)
+              2.0 + np.arange(30) * 0.001, 0.4 + np.arange(140) * 0.002]
+    point = np.r_[np.arange(240), np.repeat(np.arange(70, 100), 2)].astype(np.int64)
+    label = np.r_[np.ones(100), np.full(140, 2), np.full(60, 2)].astype(np.int32)  # 1 = handle, 2 = door
     n = len(point)
-    xyz = np.c_[x, np.zeros((n, 2))].astype(np.float32)
+    xyz = np.c_[x[point], np.zeros((n, 2))].astype(np.float32)
     ls = LabelSet(xyz, np.zeros((n, 3), np.uint8), label, np.ones(n, np.float32), np.ones(n, np.float32),
                   np.full(n, -1, np.int32), [BACKGROUND_TEXT, "handle", "door"], np.eye(3, 384, dtype=np.float32),
                   np.zeros((0, 384), np.float32))
     everywhere, stats = drop_halo(ls, point, segment, 0.5, min_owned=5)
-    assert stats["dropped"] == 60 and (everywhere.aff_id == 1).sum() == 10
+    assert stats["dropped"] == 90 and (everywhere.aff_id == 1).sum() == 10
     near, stats = drop_halo(ls, point, segment, 0.5, min_owned=5, link=0.03)
-    keep = np.ones(n, bool); keep[10:40] = False        # the ring joined to the first handle goes
-    assert stats["dropped"] == 30
+    keep = np.ones(n, bool); keep[10:40] = False; keep[70:100] = False  # the ring and the outvoted strays
+    assert stats["dropped"] == 60
     np.testing.assert_array_equal(near.xyz, xyz[keep])
     assert ((near.aff_id == 1) & (near.xyz[:, 0] >= 1.0)).sum() == 30
     with pytest.raises(OvafError, match="halo_link_voxels"):

@@ -7,9 +7,11 @@ edges and gaps) tell the surfaces apart. Each labelled cloud point votes for its
 *owns* a segment when it is the vote of at least `share` of the segment's labelled points. A label that owns
 segments holding at least `min_owned` of its samples is anchored: its samples on segments it does not own are
 halo and are dropped when a chain of its samples, each a few voxels from the next, joins them to its samples
-on owned segments: a halo rings its part, while another instance lies apart (the third burner of a hob
-whose segment the stove top shares) and keeps its samples. A label that owns no segment (a part smaller
-than its segment: the light switch inside the wall's segment) keeps every sample. Background samples are never dropped.
+on owned segments: a halo rings its part. Samples apart from it are another instance (the third burner of
+a hob whose segment the stove top shares) and stay where the label is their points' vote; elsewhere they
+are strays (a wrong name, a drifted frame) and go. A label that owns no segment (a part smaller than its
+segment: the light switch inside the wall's segment) keeps every sample. Background samples are never
+dropped.
 """
 from __future__ import annotations
 
@@ -33,6 +35,21 @@ def cloud_indices(cloud_xyz: np.ndarray, xyz: np.ndarray, max_dist: float) -> np
     return np.where(np.isfinite(dist), nn, -1).astype(np.int64)
 
 
+def point_votes(point: np.ndarray, label: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(points, their votes): each cloud point some sample reached and its most frequent label (ties to the
+    lower id). point: (n,) cloud index per sample or -1; label: (n,) label id >= 0."""
+    ok = point >= 0
+    if not ok.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    p, a = point[ok], label[ok].astype(np.int64)
+    n_lab = int(a.max()) + 1
+    keys, votes = np.unique(p * n_lab + a, return_counts=True)
+    kp, ka = keys // n_lab, keys % n_lab
+    order = np.lexsort((ka, -votes, kp))  # per point: most votes first, ties to the lower label id
+    first = np.r_[True, kp[order][1:] != kp[order][:-1]]
+    return kp[order][first], ka[order][first]
+
+
 def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, share: float) -> np.ndarray:
     """Per sample: does its label own the segment of its cloud point? (False where point is -1.)
 
@@ -42,20 +59,23 @@ def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, sha
     out = np.zeros(len(point), bool)
     if not ok.any():
         return out
-    p, a = point[ok], label[ok].astype(np.int64)
-    n_lab = int(a.max()) + 1
-    keys, votes = np.unique(p * n_lab + a, return_counts=True)
-    kp, ka = keys // n_lab, keys % n_lab
-    order = np.lexsort((ka, -votes, kp))  # per point: most votes first, ties to the lower label id
-    first = np.r_[True, kp[order][1:] != kp[order][:-1]]
-    vp, va = kp[order][first], ka[order][first]
+    vp, va = point_votes(point, label)
+    n_lab = int(label[ok].max()) + 1
     seg = segment[vp].astype(np.int64)
     labelled = np.bincount(seg, minlength=int(segment.max()) + 1)
     seg_keys, seg_votes = np.unique(seg * n_lab + va, return_counts=True)
     owned = seg_keys[seg_votes >= share * labelled[seg_keys // n_lab]]
-    sample_keys = segment[p].astype(np.int64) * n_lab + a
+    sample_keys = segment[point[ok]].astype(np.int64) * n_lab + label[ok].astype(np.int64)
     out[ok] = np.isin(sample_keys, owned)
     return out
+
+
+def wins_point(point: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Per sample: is its label its cloud point's vote? (False where point is -1.)"""
+    vp, va = point_votes(point, label)
+    vote = np.full(int(point.max()) + 1 if len(point) else 0, -1, np.int64)
+    vote[vp] = va
+    return (point >= 0) & (vote[np.maximum(point, 0)] == label)
 
 
 def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: float,
@@ -63,15 +83,16 @@ def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: f
     """`labels` without the region samples of anchored labels on segments they do not own, and counts.
 
     link: metres; a sample is halo only when a chain of its label's samples, each within `link` of the next,
-    joins it to the label's samples on owned segments (0: every such sample in the scene is halo).
+    joins it to the label's samples on owned segments, or when its label is not its point's vote (0: every
+    such sample in the scene is halo).
     """
     aff = labels.aff_id.astype(np.int64)
     owned = owned_samples(point, aff, segment, share)
     anchored = np.bincount(aff[owned], minlength=len(labels.aff_texts)) >= int(min_owned)
     anchored[BACKGROUND_ID] = False
     drop = (point >= 0) & ~owned & anchored[aff]
-    if link > 0 and drop.any():
-        drop &= _connected_to_owned(labels.xyz, aff, owned, drop, link)
+    if link > 0 and drop.any():  # apart from the part: another instance where it wins its points' votes
+        drop &= _connected_to_owned(labels.xyz, aff, owned, drop, link) | ~wins_point(point, aff)
     stats = {"dropped": int(drop.sum()), "region_samples": int((aff != BACKGROUND_ID).sum()),
              "anchored_labels": int(anchored.sum())}
     if not drop.any():
