@@ -706,6 +706,42 @@ def test_engine_drops_a_weak_door_region_beside_a_strong_handle(oracle):
     assert set(np.unique(pid[both.selected])) == {0, 1} and len(both.regions) == 2
 
 
+def test_engine_parts_a_named_things_region_into_its_decoded_parts(oracle):
+    """"the refrigerator" names a thing. The fridge door is one region at one level of cosines, its left half
+    decoding to the door's description and its right half to the handle's: it stays selected whole and is
+    parted into two regions, one per decoded part. Without part refinement it stays one region; the
+    selection is the same either way."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    xyz = store.cloud().xyz
+    door = pid == 0
+    right = door & (xyz[:, 0] > np.median(xyz[door, 0]))
+    rng = np.random.default_rng(2)
+    cos = np.where(door, rng.uniform(0.55, 0.65, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    text = "the refrigerator"
+    assert names_a_thing(text)
+    enc = TextEncoder.load(None)
+    q = enc.encode([text])[0]
+    q = q / np.linalg.norm(q)
+    descriptions = [p["description"] for p in store.gt_parts()]
+    own = enc.encode(descriptions + ["a plain wall"])[np.where(right, 1, np.where(pid >= 0, pid, -1))]
+    e = own - (own @ q)[:, None] * q
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    f = (cos[:, None] * q + np.sqrt(1 - cos ** 2)[:, None] * e).astype(np.float32)
+    meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
+            "field_variant": "oracle", "aff_texts": list(dict.fromkeys(descriptions))}
+    cache = FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=16)
+    whole = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, refine_parts=False)).run([text])[0]
+    parted = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0)).run([text])[0]
+    assert whole.mode == parted.mode == "auto"
+    np.testing.assert_array_equal(parted.selected, whole.selected)
+    np.testing.assert_array_equal(whole.selected, np.flatnonzero(door))
+    assert len(whole.regions) == 1 and len(parted.regions) == 2
+    halves = [set(r.point_indices.tolist()) for r in parted.regions]
+    assert sorted(halves, key=min) == sorted([set(np.flatnonzero(door & ~right)), set(np.flatnonzero(right))], key=min)
+    assert parted.regions[0].score >= parted.regions[1].score
+
+
 def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):
     """A fridge door and handle whose features blend (each 0.8 of the other's description embedding): the
     automatic threshold takes both in one region, and the decoded parts cut it to the handle."""
@@ -733,9 +769,10 @@ def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefe
     np.testing.assert_array_equal(cut.selected, np.flatnonzero(pid == 1))
     assert len(cut.regions) == 1 and set(np.unique(pid[cut.regions[0].point_indices])) == {1}
     assert cut.regions[0].target is not None and cut.regions[0].target.affordance == "pull"
-    # A bare noun phrase names the whole thing: its region is not cut.
+    # A bare noun phrase names the whole thing: its selection is not cut, its region is parted by part.
     thing = eng.run(["the refrigerator"])[0]
-    assert set(np.unique(pid[thing.regions[0].point_indices])) == {0, 1}
+    assert set(np.unique(pid[thing.selected])) == {0, 1}
+    assert sorted(tuple(np.unique(pid[r.point_indices])) for r in thing.regions) == [(0,), (1,)]
     # A manual threshold keeps every point above it.
     eng = QueryEngine.from_cache(store, cache, QueryConfig(region_cell_voxels=6, segment_alpha=0))
     manual = eng.run(["pull the handle of the refrigerator"], threshold=whole.threshold)[0]

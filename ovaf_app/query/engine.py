@@ -368,6 +368,8 @@ class QueryEngine:
                 sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions, grasp=grasp)
             if automatic and not grasp:
                 sel.indices, regions = self._strong_regions(sel.indices, regions)
+            if self.config.refine_parts and automatic and not grasp and names_a_thing(text):
+                regions = self._parted(s, regions, sel.threshold)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -409,6 +411,35 @@ class QueryEngine:
         gone = {id(r) for r in weak}
         drop = np.concatenate([r.point_indices for r in weak])
         return np.setdiff1d(selected, drop, assume_unique=True), [r for r in regions if id(r) not in gone]
+
+    def _parted(self, s: np.ndarray, regions: list, threshold: float) -> list:
+        """A named thing's regions, each parted by decoded (object, part): "the fridge" answers its door and its
+        handle as two regions, so each part is an instance of its own. The selection is unchanged; points of
+        parts with fewer than PART_MIN_POINTS points join the region's largest part."""
+        if not self._vocabulary()[1]:
+            return regions
+        entries = self._vocabulary()[0]
+        out, parted = [], False
+        for r in regions:
+            dec = self._decoded(r.point_indices)
+            names: dict = {}
+            key = np.empty(len(dec), np.int64)
+            for e in np.unique(dec):
+                desc = entries[e][1]
+                key[dec == e] = names.setdefault(self._described.get(desc) or desc, len(names))
+            ids, counts = np.unique(key, return_counts=True)
+            big = ids[counts >= PART_MIN_POINTS]
+            if len(big) < 2:
+                out.append(r)
+                continue
+            key[~np.isin(key, big)] = ids[np.argmax(counts)]
+            for k in big:
+                out += self._regions(s, r.point_indices[key == k], threshold)
+            parted = True
+        if not parted:
+            return regions
+        out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
+        return out[:self.max_regions]
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
