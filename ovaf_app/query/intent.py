@@ -1,8 +1,8 @@
 """What an instruction asks for beyond its embedding's similarity to the features.
 
 A bare noun phrase ("the green bottle", "the fridge") names a thing: it is answered with all of it, so its regions
-are not cut to one part (regions.best_part); an instruction with an action ("open a drawer") is answered at
-the part to act on.
+are not cut to one part (regions.best_part) but parted into a region per decoded part (the fridge's door and
+handle); an instruction with an action ("open a drawer") is answered at the part to act on.
 
 A hand-over request ("give me the knife", "hand me the scissors, please", "bring me a cup") is answered at a
 part a gripper holds: where a region's points decode to several parts (regions.best_part), only the parts with
