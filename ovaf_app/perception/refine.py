@@ -50,16 +50,18 @@ def point_votes(point: np.ndarray, label: np.ndarray) -> tuple[np.ndarray, np.nd
     return kp[order][first], ka[order][first]
 
 
-def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, share: float) -> np.ndarray:
+def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, share: float,
+                  votes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per sample: does its label own the segment of its cloud point? (False where point is -1.)
 
-    point: (n,) cloud index per sample or -1; label: (n,) label id >= 0; segment: (N,) segment id per cloud point.
+    point: (n,) cloud index per sample or -1; label: (n,) label id >= 0; segment: (N,) segment id per cloud point;
+    votes: point_votes(point, label) when the caller has them.
     """
     ok = point >= 0
     out = np.zeros(len(point), bool)
     if not ok.any():
         return out
-    vp, va = point_votes(point, label)
+    vp, va = votes if votes is not None else point_votes(point, label)
     n_lab = int(label[ok].max()) + 1
     seg = segment[vp].astype(np.int64)
     labelled = np.bincount(seg, minlength=int(segment.max()) + 1)
@@ -70,9 +72,10 @@ def owned_samples(point: np.ndarray, label: np.ndarray, segment: np.ndarray, sha
     return out
 
 
-def wins_point(point: np.ndarray, label: np.ndarray) -> np.ndarray:
-    """Per sample: is its label its cloud point's vote? (False where point is -1.)"""
-    vp, va = point_votes(point, label)
+def wins_point(point: np.ndarray, label: np.ndarray,
+               votes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Per sample: is its label its cloud point's vote? (False where point is -1.) votes: as owned_samples."""
+    vp, va = votes if votes is not None else point_votes(point, label)
     vote = np.full(int(point.max()) + 1 if len(point) else 0, -1, np.int64)
     vote[vp] = va
     return (point >= 0) & (vote[np.maximum(point, 0)] == label)
@@ -87,12 +90,13 @@ def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: f
     such sample in the scene is halo).
     """
     aff = labels.aff_id.astype(np.int64)
-    owned = owned_samples(point, aff, segment, share)
+    votes = point_votes(point, aff)
+    owned = owned_samples(point, aff, segment, share, votes)
     anchored = np.bincount(aff[owned], minlength=len(labels.aff_texts)) >= int(min_owned)
     anchored[BACKGROUND_ID] = False
     drop = (point >= 0) & ~owned & anchored[aff]
     if link > 0 and drop.any():  # apart from the part: another instance where it wins its points' votes
-        drop &= _connected_to_owned(labels.xyz, aff, owned, drop, link) | ~wins_point(point, aff)
+        drop &= _connected_to_owned(labels.xyz, aff, owned, drop, link) | ~wins_point(point, aff, votes)
     stats = {"dropped": int(drop.sum()), "region_samples": int((aff != BACKGROUND_ID).sum()),
              "anchored_labels": int(anchored.sum())}
     if not drop.any():
@@ -109,8 +113,13 @@ def _connected_to_owned(xyz: np.ndarray, label: np.ndarray, owned: np.ndarray, c
     from scipy.spatial import cKDTree
 
     out = np.zeros(len(label), bool)
-    for lab in np.unique(label[candidate]):
-        rows = np.flatnonzero((label == lab) & (candidate | owned))
+    involved = np.flatnonzero(candidate | owned)
+    involved = involved[np.argsort(label[involved], kind="stable")]  # grouped by label, ascending rows
+    starts = np.flatnonzero(np.r_[True, label[involved][1:] != label[involved][:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(involved)]):
+        rows = involved[a:b]
+        if not candidate[rows].any():
+            continue
         # samples merged per cell of half the link (a node at their mean), nodes within `link` joined
         cell = np.floor(xyz[rows] / (0.5 * link)).astype(np.int64)
         node = np.unique(cell, axis=0, return_inverse=True)[1].reshape(-1)

@@ -421,12 +421,9 @@ class QueryEngine:
         entries = self._vocabulary()[0]
         out, parted = [], False
         for r in regions:
-            dec = self._decoded(r.point_indices)
+            decoded, inverse = np.unique(self._decoded(r.point_indices), return_inverse=True)
             names: dict = {}
-            key = np.empty(len(dec), np.int64)
-            for e in np.unique(dec):
-                desc = entries[e][1]
-                key[dec == e] = names.setdefault(self._described.get(desc) or desc, len(names))
+            key = np.array([names.setdefault(self._entry_name(entries[e][1]), len(names)) for e in decoded])[inverse]
             ids, counts = np.unique(key, return_counts=True)
             big = ids[counts >= PART_MIN_POINTS]
             if len(big) < 2:
@@ -445,8 +442,12 @@ class QueryEngine:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
         when the vocabulary does not say."""
         best = self._ranked(idx, 1)
-        desc = best[0][1] if best else ""
-        return self._described.get(desc) or desc
+        return self._entry_name(best[0][1] if best else "")
+
+    def _entry_name(self, description: str) -> tuple[str, str] | str:
+        """What a vocabulary entry names: the (object, part) its description was written for, else the
+        description itself."""
+        return self._described.get(description) or description
 
     def _refine_parts(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
                       grasp: bool = False) -> tuple[np.ndarray, list]:
