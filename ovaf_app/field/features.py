@@ -79,10 +79,11 @@ class HeadFeatures:
 
     def rows(self, idx: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
         """(n, k) float32 coefficient rows (all, or those at `idx`), dequantised where quantised."""
-        c = self.coef if idx is None else self.coef[torch.as_tensor(idx)]
+        at = None if idx is None else torch.as_tensor(idx, dtype=torch.int64)  # index_select: a plain gather
+        c = self.coef if at is None else self.coef.index_select(0, at)
         if self.scale is None:
             return c.float()
-        sc = self.scale if idx is None else self.scale[torch.as_tensor(idx)]
+        sc = self.scale if at is None else self.scale.index_select(0, at)
         return c.float() * sc[:, None]
 
     @staticmethod

@@ -60,6 +60,7 @@ STREAM_ROWS = 1 << 19      # rows of a mapped cache scored (and released) at a t
 RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM may round last bits otherwise)
 DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time (bounded temporaries)
 DECODE_CANDIDATES = 8   # a region's points decode among this many entries nearest its mean feature
+RANKED_MEMO = 64  # point sets whose vocabulary cosines `_ranked` keeps (4096 indices each at most)
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
@@ -220,6 +221,7 @@ class QueryEngine:
         self._stream = cache.mapped and not small
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
+        self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
     def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
@@ -576,8 +578,14 @@ class QueryEngine:
         head, table_k = next(iter(emb.items()))
         if len(idx) > 4096:  # a region's mean feature: a spread sample is enough
             idx = idx[np.linspace(0, len(idx) - 1, 4096).astype(np.int64)]
-        c = self.cache.heads[head].rows(idx).numpy().mean(0)
-        sims = table_k @ (c / max(float(np.linalg.norm(c)), 1e-12))
+        key = np.ascontiguousarray(idx, np.int64).tobytes()  # the points the mean is taken over
+        sims = self._ranked_memo.get(key)
+        if sims is None:  # the stages of one answer rank the same region several times: gather its rows once
+            c = self.cache.heads[head].rows(idx).numpy().mean(0)
+            sims = table_k @ (c / max(float(np.linalg.norm(c)), 1e-12))
+            if len(self._ranked_memo) >= RANKED_MEMO:
+                self._ranked_memo.clear()
+            self._ranked_memo[key] = sims
         order = np.argsort(-sims)[: max(1, int(k))]
         return [(int(i), entries[i][1], float(sims[i])) for i in order]
 
