@@ -23,9 +23,9 @@ from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.intent import is_handover, names_a_thing
-from ovaf_app.query.regions import PART_MIN_POINTS, best_part, find_regions, strong_regions
+from ovaf_app.query.regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
 from ovaf_app.query.result import Region
-from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select
+from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select, sibling_threshold
 from ovaf_app.scene.ply import read_ply
 from ovaf_app.scene.store import SceneStore
 
@@ -740,6 +740,71 @@ def test_engine_parts_a_named_things_region_into_its_decoded_parts(oracle):
     halves = [set(r.point_indices.tolist()) for r in parted.regions]
     assert sorted(halves, key=min) == sorted([set(np.flatnonzero(door & ~right)), set(np.flatnonzero(right))], key=min)
     assert parted.regions[0].score >= parted.regions[1].score
+
+
+def test_engine_adds_further_instances_of_the_answers_part_below_its_threshold(oracle):
+    """The knife handle's cosines 0.67-0.71 are the answer's bump; the mug handle, whose features decode to the
+    knife handle's description (another instance of that part), and the tap handle (its own part) score
+    0.55-0.58, below the threshold but above the lower one. The mug handle joins as a second region, the
+    tap handle does not; the knife handle's own rim (half of it) at 0.55-0.58 stays out, joined to the
+    selection. sibling_share = 1 keeps the knife handle alone."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    xyz = store.cloud().xyz
+    rng = np.random.default_rng(3)
+    rim = (pid == 3) & (xyz[:, 0] > 1.655)
+    cos = np.where(pid == 3, rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = np.where(np.isin(pid, [2, 4]) | rim, rng.uniform(0.55, 0.58, len(pid)), cos)
+    text = "cut the bread with the knife"
+    desc = [p["description"] for p in store.gt_parts()]
+    desc[4] = desc[3]
+    cache = _designed_cosines(store, text, cos, desc)
+    got = {}
+    for share in (1.0, 0.8):
+        cfg = QueryConfig(segment_alpha=0, sibling_share=share)
+        got[share] = QueryEngine.from_cache(store, cache, cfg).run([text])[0]
+        assert got[share].mode == "auto" and 0.58 < got[share].threshold < 0.66
+    alone, more = got[1.0], got[0.8]
+    knife = np.flatnonzero((pid == 3) & ~rim)
+    np.testing.assert_array_equal(alone.selected, knife)
+    assert len(alone.regions) == 1
+    np.testing.assert_array_equal(more.selected, np.union1d(knife, np.flatnonzero(pid == 4)))
+    assert [set(np.unique(pid[r.point_indices])) for r in more.regions] == [{3}, {4}]
+    assert all(r.target is not None for r in more.regions)
+    with pytest.raises(OvafError, match="sibling_share"):
+        QueryConfig(sibling_share=-0.1)
+
+
+def test_cell_majority_and_apart_keep_a_separate_coherent_instance():
+    """A 20 x 20 panel with a fifth of its points flagged, spread (noise among the panel's points), keeps none;
+    a flagged 6 x 6 patch keeps all. Of two candidate patches, the one touching the selection is not apart."""
+    ij = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2)
+    g = ij * 0.01 + 0.005                                         # off the 3 cm cells' edges
+    panel = np.c_[g, np.zeros(len(g))]
+    patch = np.c_[g[(ij[:, 0] < 6) & (ij[:, 1] < 6)], np.zeros(36)] + [0.5, 0, 0]
+    xyz = np.concatenate([panel, patch])
+    flags = np.r_[(ij[:, 0] + 2 * ij[:, 1]) % 5 == 0, np.ones(len(patch), bool)]
+    kept = cell_majority(xyz, flags, 0.03)
+    assert not kept[:len(panel)].any() and kept[len(panel):].all()
+    assert not cell_majority(xyz, np.zeros(len(xyz), bool), 0.03).any()
+    sel = np.arange(len(panel))                                   # the panel is the selection
+    near = patch - [0.5 - 0.205, 0, 0]                            # 1.5 cm from the panel's edge
+    both = np.concatenate([panel, patch, near])
+    cand = np.arange(len(panel), len(both))
+    got = apart(both, sel, cand, 0.03)
+    assert got[:len(patch)].all() and not got[len(patch):].any()
+    assert apart(both, sel[:0], cand, 0.03).all()
+
+
+def test_sibling_threshold_lies_between_the_background_and_the_threshold():
+    rng = np.random.default_rng(4)
+    s = rng.normal(0.2, 0.01, 50000).astype(np.float32)
+    s[::7] = np.nan
+    low = sibling_threshold(s, 0.6, 0.8)
+    assert abs(low - (0.2 + 0.8 * 0.4)) < 0.005
+    assert sibling_threshold(s, 0.6, 1.0) == pytest.approx(0.6)
+    assert sibling_threshold(s, 0.1, 0.8) == 0.1                  # background above the threshold: no band
+    assert sibling_threshold(np.full(10, np.nan, np.float32), 0.5, 0.8) == 0.5
 
 
 def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefers(oracle):

@@ -47,11 +47,17 @@ class QueryConfig:
     part) as a strong region (another instance of the answer): a door panel just above the threshold, beside
     the handle the instruction names. In 0..1 (0 keeps every region); hand-over requests keep every region
     (their grasping part may score below the part beside it)."""
+    sibling_share: float = 0.8
+    """Further instances of an automatic answer's part below its threshold (not for hand-over requests): the
+    points scoring above background + this share of the way to the threshold (query/threshold.py
+    sibling_threshold) that decode to the best region's (object, part) and are apart from the selection join
+    the answer as further regions of about the best region's size, ranked after its own (engine._siblings):
+    the hob's other burners. In 0..1; 1 disables it."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
     def __post_init__(self) -> None:
-        for name in ("segment_alpha", "observed_weight", "weak_region_share"):
+        for name in ("segment_alpha", "observed_weight", "weak_region_share", "sibling_share"):
             v = getattr(self, name)
             if not 0.0 <= float(v) <= 1.0:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")

@@ -22,7 +22,9 @@ keeps its own feature. Queries cost nothing extra.
 
 Parts (per query): each region of an automatic selection is cut to its best part (regions.best_part), the
 part being the vocabulary entry a point's feature decodes to (QueryConfig.refine_parts); then regions whose
-mean score excess is well below the best region's leave the answer (regions.strong_regions).
+mean score excess is well below the best region's leave the answer (regions.strong_regions). Last, other
+instances of the best region's part scoring a little below the threshold join as further regions
+(QueryConfig.sibling_share).
 """
 from __future__ import annotations
 
@@ -46,12 +48,12 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing
-from .regions import PART_MIN_POINTS, best_part, find_regions, strong_regions
+from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
 from .config import MIN_REGION_CELL_M, QueryConfig
-from .threshold import select
+from .threshold import select, sibling_threshold
 
 MAX_QUERY_CHARS = 1000
 F32_COPY_BYTES = 64 << 20  # float32 copies of the coefficients up to this size (see _init)
@@ -61,6 +63,7 @@ RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM 
 DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time (bounded temporaries)
 DECODE_CANDIDATES = 8   # a region's points decode among this many entries nearest its mean feature
 RANKED_MEMO = 64  # point sets whose vocabulary cosines `_ranked` keeps (4096 indices each at most)
+SIBLING_MAX_EXTENT = 2.0  # a further instance's box diagonal is at most this many times the best region's
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
 
@@ -372,6 +375,9 @@ class QueryEngine:
                 sel.indices, regions = self._strong_regions(sel.indices, regions)
             if self.config.refine_parts and automatic and not grasp and names_a_thing(text):
                 regions = self._parted(s, regions, sel.threshold)
+            if sel.mode == "auto" and not grasp and regions:
+                sel.indices, regions = self._siblings(s, sel.indices, sel.threshold, regions,
+                                                      None if room is None else inside)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -439,6 +445,41 @@ class QueryEngine:
             return regions
         out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
         return out[:self.max_regions]
+
+    def _siblings(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
+                  inside: np.ndarray | None) -> tuple[np.ndarray, list]:
+        """(selection, regions) with further instances of the best region's (object, part) appended
+        (QueryConfig.sibling_share): the points of `inside` (every point when None) scoring in
+        (sibling_threshold, threshold] that are apart from the selection (regions.apart) and decode to that
+        part, as most of their cell's such points (regions.cell_majority), parted into regions of
+        PART_MIN_POINTS points or more and at most SIBLING_MAX_EXTENT times the best region's box diagonal (an
+        instance of a part is about its size: a fridge door decoding like its handle is no handle), up to
+        `max_regions` regions in all."""
+        share = float(self.config.sibling_share)
+        if share >= 1 or len(regions) >= self.max_regions or not self._vocabulary()[1]:
+            return selected, regions
+        pool = s if inside is None else s[inside]
+        low = sibling_threshold(pool, threshold, share)
+        band = np.flatnonzero((pool > low) & (pool <= threshold))
+        cand = band if inside is None else inside[band]
+        if cand.size < PART_MIN_POINTS:
+            return selected, regions
+        cand = cand[apart(self.cloud.xyz, selected, cand, self.region_cell)]  # first: fewer points to decode
+        if cand.size < PART_MIN_POINTS:
+            return selected, regions
+        name = self._part_of(regions[0].point_indices)
+        same = np.array([self._entry_name(d) == name for _, d, _ in self._vocabulary()[0]])
+        cand = cand[cell_majority(self.cloud.xyz[cand], same[self._decoded(cand, every_entry=True)],
+                                  self.region_cell)]
+        if cand.size < PART_MIN_POINTS:
+            return selected, regions
+        reach = SIBLING_MAX_EXTENT * float(np.linalg.norm(regions[0].extent))
+        new = [r for r in self._regions(s, cand, low)
+               if len(r.point_indices) >= PART_MIN_POINTS and float(np.linalg.norm(r.extent)) <= reach]
+        new = new[:self.max_regions - len(regions)]
+        if not new:
+            return selected, regions
+        return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description

@@ -22,6 +22,13 @@ handle, the light switch beside it) and outweigh it in score mass. A region whos
 threshold is below a share of the best mean excess (among regions of PART_MIN_POINTS points or more) is weak:
 by that mean the handle stands out, where by mass the panel does. The engine drops a weak region unless it is
 the same part as a strong one (another instance of the answer, scored lower in another room).
+
+Further instances (`apart`, `cell_majority`): points below the threshold can be other instances of the
+answer's part (the hob's other burners, scored a little lower than the first). Of the points scoring above a
+lower threshold (query/threshold.py sibling_threshold), `apart` keeps those not joined to the selection
+through the region grid (a further instance is a part of its own, never the rim of a region already in the
+answer); the engine keeps those of them decoding to the answer's part where they are most of their grid
+cell's points (`cell_majority`: a point decoding to the part amid a door panel's points is noise, not a part).
 """
 from __future__ import annotations
 
@@ -80,6 +87,30 @@ def cluster_labels(xyz: np.ndarray, radius: float, use_native: bool = True) -> n
     graph = coo_matrix((np.ones(len(r), np.int8), (r, k)), shape=(c, c))
     _, cell_label = connected_components(graph, directed=False)
     return cell_label[inv.reshape(-1)].astype(np.int64)
+
+
+def cell_majority(xyz: np.ndarray, flags: np.ndarray, radius: float) -> np.ndarray:
+    """(M,) bool: `flags` where the flagged points are at least half of their radius-grid cell's points."""
+    flags = np.asarray(flags, bool)
+    if not flags.any():
+        return flags
+    _, cell = np.unique(_pack(np.floor(np.asarray(xyz, np.float64) / max(radius, 1e-9)).astype(np.int64)),
+                        return_inverse=True)
+    cell = cell.reshape(-1)
+    share = np.bincount(cell, weights=flags) / np.bincount(cell)
+    return flags & (share[cell] >= 0.5)
+
+
+def apart(xyz: np.ndarray, selected: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
+    """(C,) bool per candidate point index: whether its component of the radius-grid graph of the selected
+    and candidate points together holds no selected point. `selected`, `candidates`: disjoint point indices."""
+    selected, candidates = np.asarray(selected, np.int64), np.asarray(candidates, np.int64)
+    if candidates.size == 0 or selected.size == 0:
+        return np.ones(candidates.size, bool)
+    lab = cluster_labels(xyz[np.concatenate([selected, candidates])], radius)
+    joined = np.zeros(int(lab.max()) + 1, bool)
+    joined[lab[:selected.size]] = True
+    return ~joined[lab[selected.size:]]
 
 
 def split_labels(coarse: np.ndarray, fine: np.ndarray, min_points: int = 5) -> np.ndarray:

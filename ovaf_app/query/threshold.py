@@ -14,6 +14,8 @@ Automatic threshold (paper sec. 3.3: "the last prominent peak in the histogram o
      reference code does (which keeps only the upper half of the bump). The adjacent peak, not the
      prominence base: when two parts' bumps are about as high (banana and apple for "the yellow fruit"),
      the base of the upper one lies below both and its minimum would take the neighbour in too.
+Further instances (`sibling_threshold`): a lower threshold, `share` of the way from the background level
+(the median score) up to the answer's threshold, below which no point is another instance of the answer.
 Fallback (mode "fallback"), never an exception: when there is no such peak, the `fallback_quantile`
 quantile of the finite scores. Constant or all-NaN scores select nothing. NaN scores are never selected.
 """
@@ -190,6 +192,24 @@ def _quantile(scores: np.ndarray, q: float) -> float:
     a, b = np.partition(inside, (lo_rank - below, hi_rank - below))[[lo_rank - below, hi_rank - below]]
     # np.quantile's own interpolation between the two order statistics, at the same fraction of the way.
     return float(np.quantile(np.array([a, b], np.float32), rank - lo_rank))
+
+
+BACKGROUND_SAMPLE = 4096  # the background level is the median of this many spread scores (about)
+
+
+def sibling_threshold(scores: np.ndarray, threshold: float, share: float) -> float:
+    """background + share * (threshold - background), background = the median of a spread sample of the
+    finite scores (BACKGROUND_SAMPLE of them, about); `threshold` itself when there are none or the
+    background is not below it."""
+    s = np.asarray(scores, np.float32)
+    sample = s[::max(1, s.size // BACKGROUND_SAMPLE)]
+    sample = sample[np.isfinite(sample)]
+    if sample.size == 0:
+        return float(threshold)
+    background = float(np.median(sample))
+    if not background < threshold:
+        return float(threshold)
+    return background + float(share) * (float(threshold) - background)
 
 
 def select(scores: np.ndarray, threshold: float | None = None, top_k: int | None = None,
