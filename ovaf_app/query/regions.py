@@ -50,6 +50,11 @@ _BIAS = 1 << (_SHIFT - 1)
 PART_MIN_POINTS = 20  # a decoded part inside a region competes when it has this many points (as min_peak_points)
 
 
+def _grid(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """(M, 3) int64 cell of each point in the grid of cell size `radius`."""
+    return np.floor(np.asarray(xyz, np.float64) / max(radius, 1e-9)).astype(np.int64)
+
+
 def _pack(g: np.ndarray) -> np.ndarray:
     g = g + _BIAS
     return (g[:, 0] << (2 * _SHIFT)) | (g[:, 1] << _SHIFT) | g[:, 2]
@@ -62,7 +67,7 @@ def cluster_labels(xyz: np.ndarray, radius: float, use_native: bool = True) -> n
     m = len(xyz)
     if m == 0:
         return np.zeros(0, np.int64)
-    g = np.floor(np.asarray(xyz, np.float64) / max(radius, 1e-9)).astype(np.int64)
+    g = _grid(xyz, radius)
     keys = _pack(g)
     # Packing is linear while every coordinate stays inside its field (checked), so a neighbour's key is the
     # cell's key plus the packed offset, and the shifted keys stay sorted (a faster search).
@@ -94,8 +99,7 @@ def cell_majority(xyz: np.ndarray, flags: np.ndarray, radius: float) -> np.ndarr
     flags = np.asarray(flags, bool)
     if not flags.any():
         return flags
-    _, cell = np.unique(_pack(np.floor(np.asarray(xyz, np.float64) / max(radius, 1e-9)).astype(np.int64)),
-                        return_inverse=True)
+    _, cell = np.unique(_pack(_grid(xyz, radius)), return_inverse=True)
     cell = cell.reshape(-1)
     share = np.bincount(cell, weights=flags) / np.bincount(cell)
     return flags & (share[cell] >= 0.5)
