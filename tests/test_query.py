@@ -267,7 +267,7 @@ def test_instructions_answered_in_chunks_match_one_batch(engine, monkeypatch):
 
     texts = ["open the fridge", "pull the drawer handle", "open the door", "press the button", "pick up the mug",
              "open the cabinet", "turn the knob"]
-    whole = engine.run(texts)
+    whole = engine.run(texts, keep_heads=True)
     monkeypatch.setattr(engine_mod, "RUN_CHUNK", 3)  # chunks of 3 and 4 (a tail of one joins the chunk before)
     parts = engine.run(texts, keep_heads=False)
     assert [r.query for r in parts] == texts
@@ -357,11 +357,21 @@ def test_engine_weights_and_single_head(oracle):
     store, cache, _ = oracle
     only_aff = QueryEngine.from_cache(store, cache, QueryConfig(visual_weight=0.0))
     assert list(only_aff.weights) == ["affordance"]
-    r = only_aff.run(["pull the handle of the refrigerator"])[0]
+    r = only_aff.run(["pull the handle of the refrigerator"], keep_heads=True)[0]
     np.testing.assert_allclose(r.scores, r.head_scores["affordance"], atol=1e-6)
-    both = QueryEngine.from_cache(store, cache).run(["pull the handle of the refrigerator"])[0]
-    np.testing.assert_allclose(both.scores, (both.head_scores["visual"] + 2 * both.head_scores["affordance"]) / 3,
-                               atol=1e-5)
+    engine = QueryEngine.from_cache(store, cache)
+    texts = ["pull the handle of the refrigerator", "open the fridge door", "turn on the light"]
+    for batch in (texts[:1], texts):  # the kernel's mat-vec and torch's GEMM
+        kept = engine.run(batch, keep_heads=True)
+        for both, fused in zip(kept, engine.run(batch)):
+            want = (both.head_scores["visual"] + 2 * both.head_scores["affordance"]) / 3
+            np.testing.assert_allclose(both.scores, want, atol=1e-5)
+            # without the per-head arrays each head's weighted cosines are added into the scores directly
+            assert not fused.head_scores
+            np.testing.assert_allclose(fused.scores, want, atol=1e-5)
+    first, second = (engine.run(["open the fridge door"])[0] for _ in range(2))
+    assert not np.shares_memory(first.scores, second.scores)  # one answer's scores outlive the next answer
+    np.testing.assert_array_equal(first.scores, second.scores)
 
 
 def test_engine_averages_the_field_with_its_stored_observations(oracle):

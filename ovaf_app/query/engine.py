@@ -29,6 +29,7 @@ instances of the best region's part scoring a little below the threshold join as
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -225,6 +226,7 @@ class QueryEngine:
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
+        self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
     def _prepared(self, store: SceneStore, cache: FeatureCache, fpath: Path):
@@ -257,8 +259,10 @@ class QueryEngine:
                 else self.visual_encoder.encode(texts)
         return q
 
-    def _head_scores(self, head: str, q: np.ndarray) -> torch.Tensor:
-        """(N, m) float32 cosines of every point with m query vectors, in one pass over the coefficients."""
+    def _head_scores(self, head: str, q: np.ndarray, weight: float = 1.0, out: torch.Tensor | None = None
+                     ) -> torch.Tensor:
+        """(N, m) float32 cosines of every point with m query vectors, times `weight`, in one pass over the
+        coefficients (the weight scales the projected queries, not the scores); into `out` when given."""
         hf = self.cache.heads[head]
         qt = torch.as_tensor(np.asarray(q, np.float32))
         if qt.shape[1] != hf.basis.shape[0]:
@@ -268,9 +272,12 @@ class QueryEngine:
         qk = hf.basis.T @ qt.T                   # (k, m)
         if head in self._column_weights:         # field and observation blocks: (1 - w) and w
             qk = qk * self._column_weights[head][:, None]
+        if weight != 1.0:
+            qk = qk * weight
         kernel = self._kernels is not None and (hf.scale is not None or qk.shape[1] <= KERNEL_MAX_QUERIES)
         f32 = None if kernel else self._coef_f32.get(head)
-        out = _score_array(hf.coef.shape[0], qk.shape[1])
+        if out is None:
+            out = _score_array(hf.coef.shape[0], qk.shape[1])
         if f32 is not None:
             return self._block_scores(f32, None, qk, out)
         rows = STREAM_ROWS if self._stream else max(1, hf.coef.shape[0])
@@ -304,12 +311,15 @@ class QueryEngine:
             out.copy_(torch.mv(coef, q[:, 0])[:, None] if q.shape[1] == 1 else coef @ q)
         return out
 
-    def scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
-        """Combined (N, m) scores, per-head (N, m) cosines and timings (ms) for validated texts."""
+    def scores(self, texts: list[str], keep_heads: bool = True
+               ) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
+        """Combined (N, m) scores, per-head (N, m) cosines (empty unless `keep_heads`) and timings (ms) for
+        validated texts."""
         with _single_thread(len(texts) <= 8 and self._coef_bytes < PARALLEL_MIN_BYTES):
-            return self._scores(texts)
+            return self._scores(texts, keep_heads)
 
-    def _scores(self, texts: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
+    def _scores(self, texts: list[str], keep_heads: bool
+                ) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
         t0 = time.perf_counter()
         q = self._encode(texts)
         t1 = time.perf_counter()
@@ -317,23 +327,39 @@ class QueryEngine:
         combined: torch.Tensor | None = None
         per_head = {}
         for head, w in self.weights.items():
-            s = self._head_scores(head, q[head])
-            per_head[head] = s
-            if combined is None:
-                combined = torch.mul(s, w / total_w, out=_score_array(*s.shape))
+            if keep_heads:
+                s = self._head_scores(head, q[head])
+                per_head[head] = s
+                if combined is None:
+                    combined = torch.mul(s, w / total_w, out=_score_array(*s.shape))
+                else:
+                    combined.add_(s, alpha=w / total_w)
+            elif combined is None:  # the first head's weighted cosines are the combined scores' start
+                combined = self._head_scores(head, q[head], w / total_w)
             else:
-                combined.add_(s, alpha=w / total_w)
+                combined.add_(self._head_scores(head, q[head], w / total_w, out=self._scratch(combined.shape)))
         t2 = time.perf_counter()
         out = combined.numpy()
         return out, {h: v.numpy() for h, v in per_head.items()}, {"encode": (t1 - t0) * 1e3, "similarity": (t2 - t1) * 1e3}
 
+    def _scratch(self, shape: torch.Size) -> torch.Tensor:
+        """An uninitialised float32 array of `shape` for a head's weighted cosines before they are added to the
+        combined scores; one instruction's is kept for the thread's next (a fresh large array costs page
+        faults), a batch's is not (it can be large)."""
+        if shape[1] > 1:
+            return _score_array(*shape)
+        kept = getattr(self._scratch_scores, "array", None)
+        if kept is None or kept.shape != shape:
+            kept = self._scratch_scores.array = _score_array(*shape)
+        return kept
+
     # --- public --------------------------------------------------------------------------------
     def run(self, texts: Sequence[str], threshold: float | None = None, top_k: int | None = None,
-            targets: bool = True, keep_heads: bool = True) -> list[QueryResult]:
+            targets: bool = True, keep_heads: bool = False) -> list[QueryResult]:
         """Answer each instruction: scores, selection, regions (best first) and a grasp target per region.
         Instructions are scored RUN_CHUNK at a time (the (N, m) score arrays stay bounded); `keep_heads`: each
-        result keeps its per-head cosines (two more (N,) arrays each; an evaluation of many instructions on a
-        big scene leaves them out)."""
+        result also keeps its per-head cosines, for inspection (two more (N,) arrays each, and passes over the
+        cloud to fill them: without them each head's weighted cosines are added into the scores directly)."""
         if threshold is not None and top_k is not None:
             raise OvafError("give either a threshold or top-k, not both")
         if top_k is not None and int(top_k) < 1:
@@ -352,7 +378,7 @@ class QueryEngine:
     def _answer(self, texts: list[str], threshold: float | None, top_k: int | None, targets: bool,
                 keep_heads: bool) -> list[QueryResult]:
         scoped = [room_scope(t, self.rooms) for t in texts]
-        all_scores, heads, shared_ms = self.scores([t for t, _ in scoped])
+        all_scores, heads, shared_ms = self.scores([t for t, _ in scoped], keep_heads)
         xyz, normals = self.cloud.xyz, self.cloud.normals
         results = []
         for j, text in enumerate(texts):
@@ -555,17 +581,18 @@ class QueryEngine:
         """(M,) vocabulary index of the entry whose description best matches each point's feature, among the
         DECODE_CANDIDATES entries nearest the points' mean feature (among all with `every_entry`: points of
         several things); argmax of the cosines, which a row's norm and quantisation scale, both positive, do not
-        change."""
+        change. The products run in torch, as scoring does: numpy's BLAS keeps threads of its own spinning after a
+        product, which take the cores from the next scoring pass (DECISIONS.md, tenth stop)."""
         if len(idx) == 0:
             return np.zeros(0, np.int64)
         head, table = next(iter(self._vocabulary()[1].items()))  # callers check that there is a table
         cand = (np.arange(len(table)) if every_entry else
                 np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64))
-        table_t = np.ascontiguousarray(np.asarray(table, np.float32)[cand].T)
+        table_t = torch.from_numpy(np.ascontiguousarray(np.asarray(table, np.float32)[cand].T))
         out = np.empty(len(idx), np.int64)
         for a in range(0, len(idx), DECODE_BLOCK):
-            rows = self._coef_np[head][idx[a:a + DECODE_BLOCK]].astype(np.float32)
-            out[a:a + len(rows)] = cand[np.argmax(rows @ table_t, axis=1)]
+            rows = torch.from_numpy(self._coef_np[head][idx[a:a + DECODE_BLOCK]]).float()
+            out[a:a + len(rows)] = cand[torch.argmax(rows @ table_t, dim=1).numpy()]
         return out
 
     def _room_points(self, room: Room) -> np.ndarray:
@@ -623,7 +650,8 @@ class QueryEngine:
         sims = self._ranked_memo.get(key)
         if sims is None:  # the stages of one answer rank the same region several times: gather its rows once
             c = self.cache.heads[head].rows(idx).numpy().mean(0)
-            sims = table_k @ (c / max(float(np.linalg.norm(c)), 1e-12))
+            c = torch.from_numpy(np.asarray(c / max(float(np.linalg.norm(c)), 1e-12), np.float32))
+            sims = (torch.from_numpy(np.asarray(table_k, np.float32)) @ c).numpy()  # torch: see _decoded
             if len(self._ranked_memo) >= RANKED_MEMO:
                 self._ranked_memo.clear()
             self._ranked_memo[key] = sims
