@@ -6,7 +6,7 @@ import pytest
 
 from capture_fixtures import K_of, default_poses, make_sevenscenes, render, room
 from conftest import plane_frame
-from ovaf_app.scene.fusion import FusionConfig, VoxelAccumulator, frame_samples, fuse_frames
+from ovaf_app.scene.fusion import FusionConfig, VoxelAccumulator, frame_samples, fuse_frames, fused_order, voxel_keys
 from ovaf_app.scene.model import Frame, Intrinsics, Scene
 from ovaf_app.scene.readers import open_capture
 from ovaf_app.scene.store import SceneStore, write_scene
@@ -97,6 +97,15 @@ def test_confidence_and_depth_range_filters():
     assert u.min() > 31 - 1  # nothing from the low-confidence left half
     assert cloud.xyz[:, 2].max() < 1.01
     assert len(fuse_frames([fr], FusionConfig(voxel=0.01, min_confidence=1))) > len(cloud)
+
+
+def test_a_fused_cloud_is_stored_in_voxel_key_order(rm):
+    """The benches build their clouds in this order (fused_order), so it must be the order fusion writes."""
+    cloud = fuse_frames(_room_frames(rm, n=2, size=(96, 72)), FusionConfig(voxel=0.02))
+    keys = voxel_keys(cloud.xyz, 0.02)
+    assert len(keys) > 100 and (np.diff(keys) > 0).all()  # one point per voxel, ascending
+    perm = np.random.default_rng(0).permutation(len(keys))
+    np.testing.assert_array_equal(cloud.xyz[perm][fused_order(cloud.xyz[perm], 0.02)], cloud.xyz)
 
 
 def test_memory_grows_with_voxels_not_frames(rm):

@@ -21,6 +21,18 @@ _OFFSET = 1 << 20  # voxel coordinates are packed into 21 bits per axis
 _COLS = 13         # per-voxel sums: xyz(3) rgb(3) view(3) normal(3) count(1)
 
 
+def voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64 packed voxel key of each point (x, then y, then z, 21 bits each): a fused cloud's points are
+    stored in ascending key order."""
+    g = np.floor(xyz * np.float32(1.0 / voxel)).astype(np.int64) + _OFFSET
+    return (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+
+
+def fused_order(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """The permutation that puts points in the order a fused cloud stores them (ascending voxel key; stable)."""
+    return np.argsort(voxel_keys(xyz, voxel), kind="stable")
+
+
 @dataclass
 class FusionConfig:
     """How frames become the scene's cloud (the `[fusion]` table of an ovaf TOML file)."""
@@ -192,8 +204,7 @@ class VoxelAccumulator:
         self._has_view = False  # view sums are only kept (and merged) when some frame supplied them
 
     def _pack(self, xyz: np.ndarray) -> np.ndarray:
-        g = np.floor(xyz * np.float32(1.0 / self.voxel)).astype(np.int64) + _OFFSET
-        return (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+        return voxel_keys(xyz, self.voxel)
 
     @staticmethod
     def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
