@@ -22,7 +22,7 @@ from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
-from ovaf_app.query.intent import is_handover, names_a_thing
+from ovaf_app.query.intent import is_handover, names_a_thing, names_part
 from ovaf_app.query.regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select, sibling_threshold
@@ -664,10 +664,11 @@ def test_weak_regions_leave_the_answer_by_mean_score_excess():
         QueryConfig(weak_region_share=1.5)
 
 
-def _designed_cosines(store, text: str, cos: np.ndarray, descriptions: list[str] | None = None) -> FeatureCache:
+def _designed_cosines(store, text: str, cos: np.ndarray, descriptions: list[str] | None = None,
+                      parts: bool = False) -> FeatureCache:
     """A cache whose features have exactly cosine `cos` (N,) with `text`'s embedding (both heads), the rest of
     each feature along its part's description (`descriptions` per part id, default the labels'), so each part
-    decodes to that description."""
+    decodes to that description; `parts`: the labels also record each description's (object, part)."""
     enc = TextEncoder.load(None)
     q = enc.encode([text])[0]
     q = q / np.linalg.norm(q)
@@ -679,6 +680,9 @@ def _designed_cosines(store, text: str, cos: np.ndarray, descriptions: list[str]
     f = (cos[:, None] * q + np.sqrt(1 - cos ** 2)[:, None] * e).astype(np.float32)
     meta = {"scene_fingerprint": store.fingerprint, "text_encoder": enc.name, "visual_encoder": f"text:{enc.name}",
             "field_variant": "oracle", "aff_texts": list(dict.fromkeys(descriptions))}
+    if parts:
+        info = {d: {"object": p["object"], "part": p["part"]} for d, p in zip(descriptions, store.gt_parts())}
+        meta["aff_info"] = [info[d] for d in meta["aff_texts"]]
     return FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=16)
 
 
@@ -783,6 +787,51 @@ def test_engine_adds_further_instances_of_the_answers_part_below_its_threshold(o
     assert all(r.target is not None for r in more.regions)
     with pytest.raises(OvafError, match="sibling_share"):
         QueryConfig(sibling_share=-0.1)
+
+
+def test_a_named_thing_gets_its_other_parts_near_it_and_a_named_part_does_not(oracle):
+    """Fridge door cosines 0.67-0.71 are the bump; its handle, 5 cm in front, and the mug handle, 1.4 m away,
+    score 0.55-0.58, below the threshold but above the lower one. "the refrigerator" gets the handle as a
+    second region, the mug handle stays out (out of reach, and another object); "the refrigerator door" names
+    the door's part and gets the door alone, as does sibling_share = 1."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(5)
+    cos = np.where(pid == 0, rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = np.where(np.isin(pid, [1, 4]), rng.uniform(0.55, 0.58, len(pid)), cos)
+    door, handle = np.flatnonzero(pid == 0), np.flatnonzero(pid == 1)
+    for text, share, want in (("the refrigerator", 0.8, [{0}, {1}]), ("the refrigerator door", 0.8, [{0}]),
+                              ("the refrigerator", 1.0, [{0}])):
+        cache = _designed_cosines(store, text, cos, parts=True)
+        r = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, sibling_share=share)).run([text])[0]
+        assert r.mode == "auto" and 0.58 < r.threshold < 0.67, (text, r.threshold)
+        assert [set(np.unique(pid[g.point_indices])) for g in r.regions] == want, text
+        np.testing.assert_array_equal(r.selected, door if len(want) == 1 else np.union1d(door, handle))
+
+
+def test_whole_object_decoding_lets_a_thin_part_compete_with_its_things_nearest_entries(oracle, monkeypatch):
+    """With one candidate entry (the one nearest the mean of the door's and handle's points: the door's), the
+    handle's points decode to the door; with the whole object's entries they decode to the handle."""
+    from ovaf_app.query import engine as engine_mod
+
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    cache = _designed_cosines(store, "the refrigerator", np.full(len(pid), 0.3), parts=True)
+    eng = QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0))
+    idx = np.flatnonzero(np.isin(pid, [0, 1]))
+    monkeypatch.setattr(engine_mod, "DECODE_CANDIDATES", 1)
+    entries = eng._vocabulary()[0]
+    names = lambda d: {eng._entry_name(entries[i][1]) for i in d}  # noqa: E731
+    assert names(eng._decoded(idx)) == {("refrigerator", "door")}
+    whole = eng._decoded(idx, whole_object=True)
+    assert names(whole[pid[idx] == 1]) == {("refrigerator", "handle")}
+    assert names(whole[pid[idx] == 0]) == {("refrigerator", "door")}
+
+
+def test_names_part_reads_singular_and_plural_part_words():
+    assert names_part("the fridge door", "door") and names_part("the cupboard doors", "door")
+    assert names_part("the scissor blades", "blade") and names_part("the tap", "tap_handle")
+    assert not names_part("the fridge", "door") and not names_part("the cream kettle", "body")
 
 
 def test_cell_majority_and_apart_keep_a_separate_coherent_instance():

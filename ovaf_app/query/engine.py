@@ -48,7 +48,7 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing
+from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
 from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
@@ -401,6 +401,9 @@ class QueryEngine:
                 sel.indices, regions = self._strong_regions(sel.indices, regions)
             if self.config.refine_parts and automatic and not grasp and names_a_thing(text):
                 regions = self._parted(s, regions, sel.threshold)
+                if sel.mode == "auto":
+                    sel.indices, regions = self._other_parts(text, s, sel.indices, sel.threshold, regions,
+                                                             None if room is None else inside)
             if sel.mode == "auto" and not grasp and regions:
                 sel.indices, regions = self._siblings(s, sel.indices, sel.threshold, regions,
                                                       None if room is None else inside)
@@ -455,7 +458,7 @@ class QueryEngine:
         entries = self._vocabulary()[0]
         out, parted = [], False
         for r in regions:
-            decoded, inverse = np.unique(self._decoded(r.point_indices), return_inverse=True)
+            decoded, inverse = np.unique(self._decoded(r.point_indices, whole_object=True), return_inverse=True)
             names: dict = {}
             key = np.array([names.setdefault(self._entry_name(entries[e][1]), len(names)) for e in decoded])[inverse]
             ids, counts = np.unique(key, return_counts=True)
@@ -471,6 +474,46 @@ class QueryEngine:
             return regions
         out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
         return out[:self.max_regions]
+
+    def _other_parts(self, text: str, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
+                     inside: np.ndarray | None) -> tuple[np.ndarray, list]:
+        """(selection, regions) with the named thing's other parts appended, unless `text` names the best
+        region's part (intent.names_part: "the fridge door" asks for the door alone). They are the points near
+        the best region (its box grown by HANDOVER_REACH_M) and in `inside` (every point when None), scoring in
+        (sibling_threshold, threshold], that decode to a part of the best region's object which no region holds
+        yet (a kettle's handle scores below its body for "the kettle"), as most of their cell's such points,
+        in regions of PART_MIN_POINTS points or more, up to `max_regions` regions in all."""
+        share = float(self.config.sibling_share)
+        if share >= 1 or not regions or len(regions) >= self.max_regions or not self._vocabulary()[1]:
+            return selected, regions
+        entries = self._vocabulary()[0]
+        best = self._part_of(regions[0].point_indices)
+        if not isinstance(best, tuple) or not best[0] or names_part(text, best[1]):
+            return selected, regions
+        held = {self._part_of(r.point_indices) for r in regions}
+        other = np.array([isinstance(n := self._entry_name(d), tuple) and n[0] == best[0] and n not in held
+                          for _, d, _ in entries])
+        if not other.any():
+            return selected, regions
+        pool = s if inside is None else s[inside]
+        low = sibling_threshold(pool, threshold, share)
+        band = np.flatnonzero((pool > low) & (pool <= threshold))
+        near = band if inside is None else inside[band]
+        xyz = self.cloud.xyz
+        p = xyz[regions[0].point_indices]
+        lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
+        near = near[np.all((xyz[near] >= lo) & (xyz[near] <= hi), axis=1)]
+        if near.size < PART_MIN_POINTS:
+            return selected, regions
+        flags = other[self._decoded(near, every_entry=True)]
+        cand = near[cell_majority(xyz[near], flags, self.region_cell)]
+        if cand.size < PART_MIN_POINTS:
+            return selected, regions
+        new = [r for r in self._regions(s, cand, low) if len(r.point_indices) >= PART_MIN_POINTS]
+        new = new[:self.max_regions - len(regions)]
+        if not new:
+            return selected, regions
+        return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
 
     def _siblings(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
                   inside: np.ndarray | None) -> tuple[np.ndarray, list]:
@@ -577,17 +620,24 @@ class QueryEngine:
         """The object a vocabulary description was written for ("" when unknown)."""
         return self._described.get(description, ("", ""))[0]
 
-    def _decoded(self, idx: np.ndarray, every_entry: bool = False) -> np.ndarray:
+    def _decoded(self, idx: np.ndarray, every_entry: bool = False, whole_object: bool = False) -> np.ndarray:
         """(M,) vocabulary index of the entry whose description best matches each point's feature, among the
         DECODE_CANDIDATES entries nearest the points' mean feature (among all with `every_entry`: points of
-        several things); argmax of the cosines, which a row's norm and quantisation scale, both positive, do not
-        change. The products run in torch, as scoring does: numpy's BLAS keeps threads of its own spinning after a
-        product, which take the cores from the next scoring pass (DECISIONS.md, tenth stop)."""
+        several things; with `whole_object`, also every part of the nearest entry's object: a thin part of a
+        large thing, the fridge's handle on its door, is seldom near the mean of the thing's points); argmax of
+        the cosines, which a row's norm and quantisation scale, both positive, do not change. The products run
+        in torch, as scoring does: numpy's BLAS keeps threads of its own spinning after a product, which take
+        the cores from the next scoring pass (DECISIONS.md, tenth stop)."""
         if len(idx) == 0:
             return np.zeros(0, np.int64)
         head, table = next(iter(self._vocabulary()[1].items()))  # callers check that there is a table
-        cand = (np.arange(len(table)) if every_entry else
-                np.array([i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)], np.int64))
+        if every_entry:
+            cand = np.arange(len(table))
+        else:
+            near = [i for i, _, _ in self._ranked(idx, DECODE_CANDIDATES)]
+            obj = self._object_of(self._vocabulary()[0][near[0]][1]) if whole_object else ""
+            own = [i for i, (_, d, _) in enumerate(self._vocabulary()[0]) if obj and self._object_of(d) == obj]
+            cand = np.array(sorted(set(near) | set(own)) if own else near, np.int64)
         table_t = torch.from_numpy(np.ascontiguousarray(np.asarray(table, np.float32)[cand].T))
         out = np.empty(len(idx), np.int64)
         for a in range(0, len(idx), DECODE_BLOCK):

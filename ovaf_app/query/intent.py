@@ -2,7 +2,10 @@
 
 A bare noun phrase ("the green bottle", "the fridge") names a thing: it is answered with all of it, so its regions
 are not cut to one part (regions.best_part) but parted into a region per decoded part (the fridge's door and
-handle); an instruction with an action ("open a drawer") is answered at the part to act on.
+handle); an instruction with an action ("open a drawer") is answered at the part to act on. A noun phrase that
+names a part ("the fridge door", "the scissor blades": `names_part`) is answered with that part alone; one that
+names the whole thing also gets the thing's other parts near its best region (a kettle's handle scores below
+its body for "the kettle").
 
 A hand-over request ("give me the knife", "hand me the scissors, please", "bring me a cup") is answered at a
 part a gripper holds: where a region's points decode to several parts (regions.best_part), only the parts with
@@ -34,3 +37,15 @@ def names_a_thing(text: str) -> bool:
     """Whether the instruction is a bare noun phrase: a determiner first, at most THING_MAX_WORDS words."""
     words = " ".join(str(text).split())
     return bool(_THING.match(words)) and len(words.split()) <= THING_MAX_WORDS
+
+
+def _stem(word: str) -> str:
+    w = word.lower()
+    return w[:-2] if w.endswith(("ches", "shes", "sses", "xes")) else w[:-1] if w.endswith("s") and len(w) > 3 else w
+
+
+def names_part(text: str, part: str) -> bool:
+    """Whether the instruction names the part (one of its words, singular or plural: "doors" names "door",
+    "faucet" names "faucet_handle")."""
+    said = {_stem(w) for w in re.findall(r"[a-z]+", str(text).lower())}
+    return any(_stem(w) in said for w in re.findall(r"[a-z]+", str(part).lower().replace("_", " ")))
