@@ -828,6 +828,27 @@ def test_whole_object_decoding_lets_a_thin_part_compete_with_its_things_nearest_
     assert names(whole[pid[idx] == 0]) == {("refrigerator", "door")}
 
 
+def test_regions_are_ranked_by_how_well_their_description_matches_the_instruction(oracle):
+    """The fridge handle (a long bar) and the tap handle score alike, so by score mass the fridge handle comes
+    first; for "I want some water from the tap" the tap handle's description ("turn the tap handle to get
+    water") matches the instruction better, and text_rank puts it first. The selection does not change."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(6)
+    cos = np.where(np.isin(pid, [1, 2]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    text = "I want some water from the tap"
+    cache = _designed_cosines(store, text, cos)
+    got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, text_rank=k)).run([text])[0]
+           for k in (0.0, 50.0)}
+    firsts = {k: set(np.unique(pid[r.regions[0].point_indices])) for k, r in got.items()}
+    assert firsts == {0.0: {1}, 50.0: {2}}
+    assert len(got[0.0].regions) == len(got[50.0].regions) == 2
+    np.testing.assert_array_equal(got[0.0].selected, got[50.0].selected)
+    assert got[50.0].regions[0].target.affordance != got[0.0].regions[0].target.affordance  # targets follow
+    with pytest.raises(OvafError, match="text_rank"):
+        QueryConfig(text_rank=-1.0)
+
+
 def test_names_part_reads_singular_and_plural_part_words():
     assert names_part("the fridge door", "door") and names_part("the cupboard doors", "door")
     assert names_part("the scissor blades", "blade") and names_part("the tap", "tap_handle")

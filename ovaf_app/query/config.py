@@ -53,6 +53,12 @@ class QueryConfig:
     sibling_threshold) that decode to the best region's (object, part) and are apart from the selection join
     the answer as further regions of about the best region's size, ranked after its own (engine._siblings):
     the hob's other burners. In 0..1; 1 disables it."""
+    text_rank: float = 50.0
+    """How strongly an automatic answer's regions are ranked by how well the description of the vocabulary
+    entry each one decodes to matches the instruction's text: a region's rank weight is its score mass times
+    exp(text_rank * (its text cosine - the best region's)), so a button described as starting the microwave
+    outranks the microwave's larger handle for "start the microwave" (engine._text_ranked). >= 0; 0 ranks by
+    score mass alone."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
@@ -61,6 +67,8 @@ class QueryConfig:
             v = getattr(self, name)
             if not 0.0 <= float(v) <= 1.0:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")
+        if not float(self.text_rank) >= 0:
+            raise OvafError(f"query config: text_rank must be >= 0, got {self.text_rank}")
         if self.visual_weight < 0 or self.affordance_weight < 0:
             raise OvafError("query config: head weights must be >= 0")
         if not float(self.region_cell_voxels) > 0:

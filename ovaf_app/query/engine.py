@@ -226,6 +226,7 @@ class QueryEngine:
         self._vocab: tuple[list[tuple[str, str, str]], dict[str, np.ndarray]] | None = None
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
+        self._desc_emb: np.ndarray | None = None  # unit text embeddings of the vocabulary's descriptions
         self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
@@ -407,6 +408,8 @@ class QueryEngine:
             if sel.mode == "auto" and not grasp and regions:
                 sel.indices, regions = self._siblings(s, sel.indices, sel.threshold, regions,
                                                       None if room is None else inside)
+            if automatic and len(regions) > 1 and float(self.config.text_rank) > 0:
+                regions = self._text_ranked(text, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -549,6 +552,22 @@ class QueryEngine:
         if not new:
             return selected, regions
         return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
+
+    def _text_ranked(self, text: str, regions: list) -> list:
+        """The regions re-ranked by score mass times exp(text_rank * (t - max t)), t = the cosine of the
+        instruction's text embedding with the description of the vocabulary entry the region's mean feature
+        matches best (QueryConfig.text_rank); unchanged without a vocabulary."""
+        entries = self._vocabulary()[0]
+        if not self._vocabulary()[1]:
+            return regions
+        if self._desc_emb is None:
+            e = np.asarray(self.text_encoder.encode([d for _, d, _ in entries]), np.float64)
+            self._desc_emb = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+        q = np.asarray(self.text_encoder.encode([text])[0], np.float64)
+        named = [self._ranked(r.point_indices, 1)[0][0] for r in regions]
+        t = self._desc_emb[named] @ (q / max(float(np.linalg.norm(q)), 1e-12))
+        w = np.array([r.score for r in regions]) * np.exp(float(self.config.text_rank) * (t - t.max()))
+        return [regions[i] for i in np.argsort(-w, kind="stable")]
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
