@@ -23,7 +23,8 @@ from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
 from ovaf_app.query.intent import is_handover, names_a_thing, names_part
-from ovaf_app.query.regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
+from ovaf_app.query.regions import (PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, in_box,
+                                    strong_regions)
 from ovaf_app.query.result import Region
 from ovaf_app.query.threshold import auto_threshold, histogram, prominent_peaks, select, sibling_threshold
 from ovaf_app.scene.ply import read_ply
@@ -874,6 +875,18 @@ def test_cell_majority_and_apart_keep_a_separate_coherent_instance():
     got = apart(both, sel, cand, 0.03)
     assert got[:len(patch)].all() and not got[len(patch):].any()
     assert apart(both, sel[:0], cand, 0.03).all()
+
+
+def test_in_box_keeps_the_points_inside_as_a_whole_row_test_does():
+    rng = np.random.default_rng(7)
+    xyz = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+    xyz[:10] = [0.2, -0.1, 0.3]                               # on the box's faces: inside (closed box)
+    lo, hi = np.array([-0.3, -0.1, -0.5], np.float32), np.array([0.2, 0.6, 0.3], np.float32)
+    want = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1))
+    assert want.size > 100 and set(range(10)) <= set(want)
+    np.testing.assert_array_equal(in_box(xyz, lo, hi), want)
+    some = rng.permutation(5000)[:2000]
+    np.testing.assert_array_equal(in_box(xyz, lo, hi, some), some[np.isin(some, want)])
 
 
 def test_sibling_threshold_lies_between_the_background_and_the_threshold():

@@ -49,7 +49,7 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
-from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, strong_regions
+from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, in_box, strong_regions
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
@@ -505,7 +505,7 @@ class QueryEngine:
         xyz = self.cloud.xyz
         p = xyz[regions[0].point_indices]
         lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
-        near = near[np.all((xyz[near] >= lo) & (xyz[near] <= hi), axis=1)]
+        near = in_box(xyz, lo, hi, near)
         if near.size < PART_MIN_POINTS:
             return selected, regions
         flags = other[self._decoded(near, every_entry=True)]
@@ -627,7 +627,7 @@ class QueryEngine:
         xyz = self.cloud.xyz
         p = xyz[region.point_indices]
         lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
-        near = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1))
+        near = in_box(xyz, lo, hi)
         cand = near[np.isin(self._decoded(near, every_entry=True), own)]
         if cand.size < PART_MIN_POINTS:
             return selected, region

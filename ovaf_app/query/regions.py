@@ -105,6 +105,22 @@ def cell_majority(xyz: np.ndarray, flags: np.ndarray, radius: float) -> np.ndarr
     return flags & (share[cell] >= 0.5)
 
 
+def in_box(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """The indices (of `idx`, in its order, when given; else of every point, ascending) whose points lie in [lo, hi],
+    one axis at a time, each test on the points the previous kept: a whole (N, 3) comparison reduced along its
+    rows costs several times more on a large cloud."""
+    if idx is None:
+        idx = np.flatnonzero((xyz[:, 0] >= lo[0]) & (xyz[:, 0] <= hi[0]))
+    else:
+        idx = np.asarray(idx, np.int64)
+        v = xyz[idx, 0]
+        idx = idx[(v >= lo[0]) & (v <= hi[0])]
+    for a in (1, 2):
+        v = xyz[idx, a]
+        idx = idx[(v >= lo[a]) & (v <= hi[a])]
+    return idx
+
+
 def apart(xyz: np.ndarray, selected: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
     """(C,) bool per candidate point index: whether its component of the radius-grid graph of the selected
     and candidate points together holds no selected point. `selected`, `candidates`: disjoint point indices."""
