@@ -120,6 +120,9 @@ def test_ingest_reads_fusion_and_ingest_tables_and_flags_win(tmp_path):
     ("[query]\nmax_region = 3\n", "unknown keys ['max_region']"),
     ("[query]\nobserved_weight = 2.0\n", "observed_weight must be in 0..1"),
     ("[query.threshold]\nbinz = 3\n", "unknown threshold keys ['binz']"),
+    ("[query]\ntext_rank = \"x\"\n", "text_rank must be a number, got 'x'"),
+    ("[query]\nrefine_parts = 1\n", "refine_parts must be true or false"),
+    ("[query.threshold]\nbins = 12.5\n", "bins must be a whole number"),
     ("[query]\nmax_regions = [", "not valid TOML"),
     ("query = 3\n", "not an ovaf project file"),
 ])

@@ -92,16 +92,35 @@ class QueryConfig:
         if set(d) - known:
             raise OvafError(f"query config: unknown keys {sorted(set(d) - known)} (known: {', '.join(sorted(known))})")
         th = d.pop("threshold", None)
+        d = _typed(QueryConfig(), d, "query config")
         if th is not None:
             tk = {f.name for f in fields(ThresholdConfig)}
             if not isinstance(th, Mapping) or set(th) - tk:
                 bad = sorted(set(th) - tk) if isinstance(th, Mapping) else th
                 raise OvafError(f"query config: unknown threshold keys {bad} (known: {', '.join(sorted(tk))})")
-            d["threshold"] = replace(ThresholdConfig(), **th)
+            d["threshold"] = replace(ThresholdConfig(), **_typed(ThresholdConfig(), th, "query config: threshold"))
         try:
             return QueryConfig(**d)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise OvafError(f"query config: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _typed(defaults: Any, table: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """`table`'s values checked against the types of `defaults`' fields: true/false for a flag, a number for a
+    number (an integer where the default is one), as the TOML file must write them."""
+    out = {}
+    for k, v in table.items():
+        t = type(getattr(defaults, k))
+        if t is bool and not isinstance(v, bool):
+            raise OvafError(f"{where}: {k} must be true or false, got {v!r}")
+        if t in (int, float):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise OvafError(f"{where}: {k} must be a number, got {v!r}")
+            if t is int and v != int(v):
+                raise OvafError(f"{where}: {k} must be a whole number, got {v!r}")
+            v = t(v)
+        out[k] = v
+    return out
