@@ -60,8 +60,7 @@ def _build(n: int, root: Path, encoder, noise: float = 0.035, rank: int = 32):
     rng = np.random.default_rng(0)
     side = float(np.sqrt(n * 1e-4))  # a surface sampled at ~1 cm spacing, like a fused cloud
     xyz = np.concatenate([rng.random((n, 2)) * side, rng.normal(0, 0.002, (n, 1))], 1).astype(np.float32)
-    if os.environ.get("OVAF_BENCH_ORDER", "fused") == "fused":
-        xyz = xyz[fused_order(xyz, 0.01)]  # stored as fusion stores a cloud: by voxel key
+    xyz = xyz[fused_order(xyz, 0.01)]  # stored as fusion stores a cloud: by voxel key
     cell = np.floor(xyz[:, :2] / 0.3).astype(np.int64)
     h = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663)) % 1000
     # 70 % of the surface is background (floor, wall, ...), the rest spread over the part phrases.

@@ -51,8 +51,7 @@ def build(n: int, root: Path, noise: float = 0.035, rank: int = 32) -> tuple[Pat
     xyz = np.empty((n, 3), np.float32)
     xyz[:, :2] = rng.random((n, 2), np.float32) * side
     xyz[:, 2] = rng.normal(0, 0.002, n).astype(np.float32)
-    if os.environ.get("OVAF_BENCH_ORDER", "fused") == "fused":
-        xyz = xyz[fused_order(xyz, 0.01)]  # stored as fusion stores a cloud: by voxel key
+    xyz = xyz[fused_order(xyz, 0.01)]  # stored as fusion stores a cloud: by voxel key
     cell = np.floor(xyz[:, :2] / 0.3).astype(np.int64)
     h = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663)) % 1000
     del cell

@@ -29,10 +29,11 @@ instances of the best region's part scoring a little below the threshold join as
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -400,14 +401,14 @@ class QueryEngine:
                 sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions, grasp=grasp)
             if automatic and not grasp:
                 sel.indices, regions = self._strong_regions(sel.indices, regions)
+            # the band below the threshold that other parts and further instances are taken from: one pass
+            band = functools.cache(lambda: self._band(s, sel.threshold, None if room is None else inside))
             if self.config.refine_parts and automatic and not grasp and names_a_thing(text):
                 regions = self._parted(s, regions, sel.threshold)
                 if sel.mode == "auto":
-                    sel.indices, regions = self._other_parts(text, s, sel.indices, sel.threshold, regions,
-                                                             None if room is None else inside)
+                    sel.indices, regions = self._other_parts(text, s, sel.indices, regions, band)
             if sel.mode == "auto" and not grasp and regions:
-                sel.indices, regions = self._siblings(s, sel.indices, sel.threshold, regions,
-                                                      None if room is None else inside)
+                sel.indices, regions = self._siblings(s, sel.indices, regions, band)
             if automatic and len(regions) > 1 and float(self.config.text_rank) > 0:
                 regions = self._text_ranked(text, regions)
             t2 = time.perf_counter()
@@ -478,16 +479,31 @@ class QueryEngine:
         out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
         return out[:self.max_regions]
 
-    def _other_parts(self, text: str, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
-                     inside: np.ndarray | None) -> tuple[np.ndarray, list]:
+    def _band(self, s: np.ndarray, threshold: float, inside: np.ndarray | None) -> tuple[float, np.ndarray]:
+        """(low, indices): sibling_threshold of the scores of `inside` (every point when None) and the points
+        of `inside` scoring in (low, threshold], ascending."""
+        pool = s if inside is None else s[inside]
+        low = sibling_threshold(pool, threshold, float(self.config.sibling_share))
+        band = np.flatnonzero((pool > low) & (pool <= threshold))
+        return low, band if inside is None else inside[band]
+
+    def _appended(self, selected: np.ndarray, regions: list, new: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) with the first of `new` appended, up to `max_regions` regions in all."""
+        new = new[:self.max_regions - len(regions)]
+        if not new:
+            return selected, regions
+        return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
+
+    def _other_parts(self, text: str, s: np.ndarray, selected: np.ndarray, regions: list,
+                     band: Callable[[], tuple[float, np.ndarray]]) -> tuple[np.ndarray, list]:
         """(selection, regions) with the named thing's other parts appended, unless `text` names the best
-        region's part (intent.names_part: "the fridge door" asks for the door alone). They are the points near
-        the best region (its box grown by HANDOVER_REACH_M) and in `inside` (every point when None), scoring in
-        (sibling_threshold, threshold], that decode to a part of the best region's object which no region holds
-        yet (a kettle's handle scores below its body for "the kettle"), as most of their cell's such points,
-        in regions of PART_MIN_POINTS points or more, up to `max_regions` regions in all."""
-        share = float(self.config.sibling_share)
-        if share >= 1 or not regions or len(regions) >= self.max_regions or not self._vocabulary()[1]:
+        region's part (intent.names_part: "the fridge door" asks for the door alone). They are the points of
+        the `band` below the threshold (`_band`) near the best region (its box grown by HANDOVER_REACH_M) that
+        decode to a part of the best region's object which no region holds yet (a kettle's handle scores below
+        its body for "the kettle"), as most of their cell's such points, in regions of PART_MIN_POINTS points
+        or more, up to `max_regions` regions in all."""
+        if float(self.config.sibling_share) >= 1 or not regions or len(regions) >= self.max_regions \
+                or not self._vocabulary()[1]:
             return selected, regions
         entries = self._vocabulary()[0]
         best = self._part_of(regions[0].point_indices)
@@ -498,10 +514,7 @@ class QueryEngine:
                           for _, d, _ in entries])
         if not other.any():
             return selected, regions
-        pool = s if inside is None else s[inside]
-        low = sibling_threshold(pool, threshold, share)
-        band = np.flatnonzero((pool > low) & (pool <= threshold))
-        near = band if inside is None else inside[band]
+        low, near = band()
         xyz = self.cloud.xyz
         p = xyz[regions[0].point_indices]
         lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
@@ -513,27 +526,19 @@ class QueryEngine:
         if cand.size < PART_MIN_POINTS:
             return selected, regions
         new = [r for r in self._regions(s, cand, low) if len(r.point_indices) >= PART_MIN_POINTS]
-        new = new[:self.max_regions - len(regions)]
-        if not new:
-            return selected, regions
-        return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
+        return self._appended(selected, regions, new)
 
-    def _siblings(self, s: np.ndarray, selected: np.ndarray, threshold: float, regions: list,
-                  inside: np.ndarray | None) -> tuple[np.ndarray, list]:
+    def _siblings(self, s: np.ndarray, selected: np.ndarray, regions: list,
+                  band: Callable[[], tuple[float, np.ndarray]]) -> tuple[np.ndarray, list]:
         """(selection, regions) with further instances of the best region's (object, part) appended
-        (QueryConfig.sibling_share): the points of `inside` (every point when None) scoring in
-        (sibling_threshold, threshold] that are apart from the selection (regions.apart) and decode to that
-        part, as most of their cell's such points (regions.cell_majority), parted into regions of
-        PART_MIN_POINTS points or more and at most SIBLING_MAX_EXTENT times the best region's box diagonal (an
-        instance of a part is about its size: a fridge door decoding like its handle is no handle), up to
-        `max_regions` regions in all."""
-        share = float(self.config.sibling_share)
-        if share >= 1 or len(regions) >= self.max_regions or not self._vocabulary()[1]:
+        (QueryConfig.sibling_share): the points of the `band` below the threshold (`_band`) that are apart
+        from the selection (regions.apart) and decode to that part, as most of their cell's such points
+        (regions.cell_majority), parted into regions of PART_MIN_POINTS points or more and at most
+        SIBLING_MAX_EXTENT times the best region's box diagonal (an instance of a part is about its size: a
+        fridge door decoding like its handle is no handle), up to `max_regions` regions in all."""
+        if float(self.config.sibling_share) >= 1 or len(regions) >= self.max_regions or not self._vocabulary()[1]:
             return selected, regions
-        pool = s if inside is None else s[inside]
-        low = sibling_threshold(pool, threshold, share)
-        band = np.flatnonzero((pool > low) & (pool <= threshold))
-        cand = band if inside is None else inside[band]
+        low, cand = band()
         if cand.size < PART_MIN_POINTS:
             return selected, regions
         cand = cand[apart(self.cloud.xyz, selected, cand, self.region_cell)]  # first: fewer points to decode
@@ -548,10 +553,7 @@ class QueryEngine:
         reach = SIBLING_MAX_EXTENT * float(np.linalg.norm(regions[0].extent))
         new = [r for r in self._regions(s, cand, low)
                if len(r.point_indices) >= PART_MIN_POINTS and float(np.linalg.norm(r.extent)) <= reach]
-        new = new[:self.max_regions - len(regions)]
-        if not new:
-            return selected, regions
-        return np.union1d(selected, np.concatenate([r.point_indices for r in new])), regions + new
+        return self._appended(selected, regions, new)
 
     def _text_ranked(self, text: str, regions: list) -> list:
         """The regions re-ranked by score mass times exp(text_rank * (t - max t)), t = the cosine of the
