@@ -59,6 +59,12 @@ class QueryConfig:
     exp(text_rank * (its text cosine - the best region's)), so a button described as starting the microwave
     outranks the microwave's larger handle for "start the microwave" (engine._text_ranked). >= 0; 0 ranks by
     score mass alone."""
+    colour_rank: float = 20.0
+    """How strongly an automatic answer's regions are ranked by the colours the instruction names ("the teal
+    bottle"): a region's rank weight is also multiplied by exp(colour_rank * (its colour share - the best
+    region's)), the share being the fraction of its points whose capture colour is classed as a named colour
+    (query/colour.py); another instance of a region's part with much less of the colour leaves the answer
+    (engine._reranked). >= 0; 0 ignores colour words."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
@@ -67,8 +73,9 @@ class QueryConfig:
             v = getattr(self, name)
             if not 0.0 <= float(v) <= 1.0:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")
-        if not float(self.text_rank) >= 0:
-            raise OvafError(f"query config: text_rank must be >= 0, got {self.text_rank}")
+        for name in ("text_rank", "colour_rank"):
+            if not float(getattr(self, name)) >= 0:
+                raise OvafError(f"query config: {name} must be >= 0, got {getattr(self, name)}")
         if self.visual_weight < 0 or self.affordance_weight < 0:
             raise OvafError("query config: head weights must be >= 0")
         if not float(self.region_cell_voxels) > 0:

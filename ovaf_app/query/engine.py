@@ -54,6 +54,7 @@ from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regi
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
+from .colour import COLOUR_KEEP_SHARE, COLOUR_MIN_SHARE, colour_share, named_colours, white_reference
 from .config import MIN_REGION_CELL_M, QueryConfig
 from .threshold import select, sibling_threshold
 
@@ -228,6 +229,7 @@ class QueryEngine:
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
         self._desc_emb: np.ndarray | None = None  # unit text embeddings of the vocabulary's descriptions
+        self._white: float | None = None  # the cloud's white reference (query/colour.py), on first colour word
         self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
 
@@ -409,8 +411,8 @@ class QueryEngine:
                     sel.indices, regions = self._other_parts(text, s, sel.indices, regions, band)
             if sel.mode == "auto" and not grasp and regions:
                 sel.indices, regions = self._siblings(s, sel.indices, regions, band)
-            if automatic and len(regions) > 1 and float(self.config.text_rank) > 0:
-                regions = self._text_ranked(text, regions)
+            if automatic and len(regions) > 1:
+                sel.indices, regions = self._reranked(text, sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -555,21 +557,49 @@ class QueryEngine:
                if len(r.point_indices) >= PART_MIN_POINTS and float(np.linalg.norm(r.extent)) <= reach]
         return self._appended(selected, regions, new)
 
-    def _text_ranked(self, text: str, regions: list) -> list:
-        """The regions re-ranked by score mass times exp(text_rank * (t - max t)), t = the cosine of the
-        instruction's text embedding with the description of the vocabulary entry the region's mean feature
-        matches best (QueryConfig.text_rank); unchanged without a vocabulary."""
-        entries = self._vocabulary()[0]
-        if not self._vocabulary()[1]:
-            return regions
-        if self._desc_emb is None:
-            e = np.asarray(self.text_encoder.encode([d for _, d, _ in entries]), np.float64)
-            self._desc_emb = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-        q = np.asarray(self.text_encoder.encode([text])[0], np.float64)
-        named = [self._ranked(r.point_indices, 1)[0][0] for r in regions]
-        t = self._desc_emb[named] @ (q / max(float(np.linalg.norm(q)), 1e-12))
-        w = np.array([r.score for r in regions]) * np.exp(float(self.config.text_rank) * (t - t.max()))
-        return [regions[i] for i in np.argsort(-w, kind="stable")]
+    def _reranked(self, text: str, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) ranked by score mass times exp(text_rank * (t - max t)) times
+        exp(colour_rank * (c - max c)), then without the other-coloured instances.
+        - t: the cosine of the instruction's text embedding with the description of the vocabulary entry the
+          region's mean feature matches best (QueryConfig.text_rank; none without a vocabulary).
+        - c: the share of the region's points in the colours the instruction names (query/colour.py,
+          QueryConfig.colour_rank). It counts only when some region reaches COLOUR_MIN_SHARE; below that, the
+          capture does not show the colour.
+        A region then leaves the answer when a region ranked before it names the same (object, part) and its
+        colour share is below COLOUR_KEEP_SHARE of that region's: the red marker, for "the black marker"."""
+        entries, tables = self._vocabulary()
+        weight = np.array([r.score for r in regions], np.float64)
+        named = [self._ranked(r.point_indices, 1)[0][0] for r in regions] if tables else []
+        if named and float(self.config.text_rank) > 0:
+            if self._desc_emb is None:
+                e = np.asarray(self.text_encoder.encode([d for _, d, _ in entries]), np.float64)
+                self._desc_emb = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+            q = np.asarray(self.text_encoder.encode([text])[0], np.float64)
+            t = self._desc_emb[named] @ (q / max(float(np.linalg.norm(q)), 1e-12))
+            weight *= np.exp(float(self.config.text_rank) * (t - t.max()))
+        colours = named_colours(text) if float(self.config.colour_rank) > 0 else []
+        if colours:
+            if self._white is None:
+                self._white = white_reference(self.cloud.rgb)
+            c = np.array([colour_share(self.cloud.rgb[r.point_indices], colours, self._white) for r in regions])
+            if c.max() < COLOUR_MIN_SHARE:
+                colours = []
+            else:
+                weight *= np.exp(float(self.config.colour_rank) * (c - c.max()))
+        order = np.argsort(-weight, kind="stable")
+        if not colours or not named:
+            return selected, [regions[i] for i in order]
+        keep, best_share = [], {}
+        for i in order:
+            name = self._entry_name(entries[named[i]][1])
+            if name in best_share and c[i] < COLOUR_KEEP_SHARE * best_share[name]:
+                continue
+            best_share.setdefault(name, c[i])
+            keep.append(i)
+        if len(keep) < len(order):
+            gone = np.concatenate([regions[i].point_indices for i in order if i not in set(keep)])
+            selected = np.setdiff1d(selected, gone, assume_unique=True)
+        return selected, [regions[i] for i in keep]
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
