@@ -57,7 +57,7 @@ class QueryConfig:
     """How strongly an automatic answer's regions are ranked by how well the description of the vocabulary
     entry each one decodes to matches the instruction's text: a region's rank weight is its score mass times
     exp(text_rank * (its text cosine - the best region's)), so a button described as starting the microwave
-    outranks the microwave's larger handle for "start the microwave" (engine._text_ranked). >= 0; 0 ranks by
+    outranks the microwave's larger handle for "start the microwave" (engine._reranked). >= 0; 0 ranks by
     score mass alone."""
     colour_rank: float = 20.0
     """How strongly an automatic answer's regions are ranked by the colours the instruction names ("the teal
