@@ -41,6 +41,10 @@ class QueryConfig:
     to (the field's vocabulary), the one with the highest mean score (query/regions.py best_part), so "open a
     drawer" answers with the handle, not the handle and the front around it; false keeps every point above the
     threshold."""
+    cut_bleed: bool = True
+    """Cut from each region of an automatic answer on a fitting (a handle pulled, a knob turned, a button
+    pressed: intent.FITTING_AFFORDANCES) the flat patches of a surface that runs on beyond it, the door its
+    labels bled onto (query/regions.py continuing_surface, engine._unbled); false keeps them."""
     weak_region_share: float = 0.5
     """A region of an automatic selection whose mean score excess over the threshold is below this share of
     the best region's leaves the answer (query/regions.py strong_regions) unless it names the same (object,
@@ -82,8 +86,9 @@ class QueryConfig:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if not float(self.region_split_voxels) >= 0:
             raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
-        if not isinstance(self.refine_parts, bool):
-            raise OvafError(f"query config: refine_parts must be true or false, got {self.refine_parts!r}")
+        for name in ("refine_parts", "cut_bleed"):
+            if not isinstance(getattr(self, name), bool):
+                raise OvafError(f"query config: {name} must be true or false, got {getattr(self, name)!r}")
         if int(self.max_regions) < 1:
             raise OvafError(f"query config: max_regions must be >= 1, got {self.max_regions}")
 

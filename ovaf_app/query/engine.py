@@ -49,8 +49,9 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .intent import GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
-from .regions import PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, in_box, strong_regions
+from .intent import FITTING_AFFORDANCES, GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
+from .regions import (PART_MIN_POINTS, apart, best_part, cell_majority, continuing_surface, find_regions, in_box,
+                      strong_regions)
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
@@ -66,6 +67,9 @@ RUN_CHUNK = 16  # `run` scores this many instructions at a time (a float32 GEMM 
 DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time (bounded temporaries)
 DECODE_CANDIDATES = 8   # a region's points decode among this many entries nearest its mean feature
 RANKED_MEMO = 64  # point sets whose vocabulary cosines `_ranked` keeps (4096 indices each at most)
+BLEED_REACH_M = 0.10  # how far beyond a region a surface it bled onto is followed
+BLEED_PLANE_VOXELS = 1.0  # how far off a flat patch's plane a point still lies on it, in scene voxels
+BLEED_WIDTH_VOXELS = 1.0  # a flat patch's spread across its plane (std) of at least this, in voxels: a panel
 SIBLING_MAX_EXTENT = 2.0  # a further instance's box diagonal is at most this many times the best region's
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
@@ -229,6 +233,7 @@ class QueryEngine:
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
         self._desc_emb: np.ndarray | None = None  # unit text embeddings of the vocabulary's descriptions
+        self._segments: np.ndarray | None = None  # the scene's geometric segments, on first need
         self._white: float | None = None  # the cloud's white reference (query/colour.py), on first colour word
         self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
@@ -411,6 +416,8 @@ class QueryEngine:
                     sel.indices, regions = self._other_parts(text, s, sel.indices, regions, band)
             if sel.mode == "auto" and not grasp and regions:
                 sel.indices, regions = self._siblings(s, sel.indices, regions, band)
+            if automatic and regions and self.config.cut_bleed:
+                sel.indices, regions = self._unbled(s, sel.indices, regions, sel.threshold)
             if automatic and len(regions) > 1:
                 sel.indices, regions = self._reranked(text, sel.indices, regions)
             t2 = time.perf_counter()
@@ -556,6 +563,47 @@ class QueryEngine:
         new = [r for r in self._regions(s, cand, low)
                if len(r.point_indices) >= PART_MIN_POINTS and float(np.linalg.norm(r.extent)) <= reach]
         return self._appended(selected, regions, new)
+
+    def _unbled(self, s: np.ndarray, selected: np.ndarray, regions: list, threshold: float
+                ) -> tuple[np.ndarray, list]:
+        """(selection, regions) without the flat patches of surfaces that run on beyond a region of a fitting
+        (a part whose entry's affordance is in intent.FITTING_AFFORDANCES: a handle pulled, a knob turned, a
+        button pressed), found by regions.continuing_surface within BLEED_REACH_M of the region. A fridge
+        handle's labels bleed onto the door around it, and score as the handle does, but the door's plane goes
+        on past the region while the handle stands off it. The rest of a cut region is parted into regions
+        again; a region with fewer than PART_MIN_POINTS points off such patches is a patch, and leaves the
+        answer, unless every region is one (a switch plate nearly flush with its wall)."""
+        xyz, normals = self.cloud.xyz, self.cloud.normals
+        entries, tables = self._vocabulary()
+        if normals is None or not len(normals) or not tables:
+            return selected, regions
+        if self._segments is None:
+            self._segments = ensure_segments(self.store)
+        tol = max(BLEED_PLANE_VOXELS * self.store.voxel, MIN_REGION_CELL_M)
+        out, drop, patches = [], [], []
+        for r in regions:
+            idx = r.point_indices
+            if len(idx) < PART_MIN_POINTS or entries[self._ranked(idx, 1)[0][0]][0] not in FITTING_AFFORDANCES:
+                out.append(r)
+                continue
+            p = xyz[idx]
+            near = in_box(xyz, p.min(axis=0) - BLEED_REACH_M, p.max(axis=0) + BLEED_REACH_M)
+            patch = continuing_surface(xyz, normals, self._segments, idx, np.setdiff1d(near, idx), self.region_cell,
+                                       tol, width=BLEED_WIDTH_VOXELS * self.store.voxel)
+            if not patch.any():
+                out.append(r)
+            elif int((~patch).sum()) < PART_MIN_POINTS:
+                patches.append(r)
+            else:
+                drop.append(idx[patch])
+                out += self._regions(s, idx[~patch], threshold)
+        if not out:  # every region is a patch: a flush switch plate, say; nothing is cut
+            return selected, regions
+        drop += [r.point_indices for r in patches]
+        if not drop:
+            return selected, regions
+        out.sort(key=lambda r: -r.score)  # stable: equal masses keep their order
+        return np.setdiff1d(selected, np.concatenate(drop)), out[:self.max_regions]
 
     def _reranked(self, text: str, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
         """(selection, regions) ranked by score mass times exp(text_rank * (t - max t)) times

@@ -18,6 +18,8 @@ from __future__ import annotations
 import re
 
 GRASP_AFFORDANCES = frozenset({"hold", "grasp", "carry"})
+# parts worked in place on the surface they are mounted on (a handle pulled, a knob turned, a button pressed)
+FITTING_AFFORDANCES = frozenset({"pull", "pinch_pull", "turn", "rotate", "press", "plug_in", "unplug"})
 HANDOVER_REACH_M = 0.15  # how far around a hand-over's best region its object's grasping part is looked for
 _HANDOVER = re.compile(r"^(?:please\s+|(?:can|could|would|will)\s+you\s+)?(?:give|hand|bring|pass|fetch)\s+(?:me|us)\b",
                        re.IGNORECASE)

@@ -133,6 +133,55 @@ def apart(xyz: np.ndarray, selected: np.ndarray, candidates: np.ndarray, radius:
     return ~joined[lab[selected.size:]]
 
 
+_ALL_DELTAS = np.concatenate([[0], _DELTAS, -_DELTAS])  # the 27 cells around a cell, packed
+NORMAL_AGREE = 0.7       # |cos| between a point's normal and a patch's plane normal that counts as lying along it
+CONTINUE_MIN_POINTS = 5  # coplanar points beyond a patch that make it part of a surface running on
+RUN_ON_SHARE = 0.5       # ... and at least this share of the patch's own points
+
+
+def continuing_surface(xyz: np.ndarray, normals: np.ndarray, segments: np.ndarray, region: np.ndarray,
+                       outside: np.ndarray, radius: float, tol: float, width: float = 0.0,
+                       min_points: int = CONTINUE_MIN_POINTS) -> np.ndarray:
+    """(M,) bool per point of `region` (point indices): whether its geometric segment (`segments`, per cloud
+    point), within the region, is a flat patch of a surface that runs on beyond the region.
+    - flat: PART_MIN_POINTS points or more, spread at most `tol` off their best plane (least principal axis)
+      and at least `width` across it (middle axis): a panel, not the narrow face of a bar;
+    - runs on: at least `min_points`, and RUN_ON_SHARE of the patch's points, of the `outside` points (point
+      indices, none in the region) lie within `tol` of the patch's plane with normals along it (NORMAL_AGREE),
+      are reached from the patch along them (`radius`-grid components) and lie more than `radius` outside the
+      region's box.
+    The patch of a door a handle's labels bled onto, not the handle standing off it."""
+    region, outside = np.asarray(region, np.int64), np.asarray(outside, np.int64)
+    if region.size == 0 or outside.size == 0:
+        return np.zeros(region.size, bool)
+    ids, inv = np.unique(segments[region], return_inverse=True)
+    inv = inv.reshape(-1)
+    k = len(ids)
+    p = np.asarray(xyz[region], np.float64)
+    count = np.bincount(inv, minlength=k).astype(np.float64)
+    centre = np.stack([np.bincount(inv, weights=p[:, a], minlength=k) for a in range(3)], 1) / count[:, None]
+    d = p - centre[inv]
+    cov = np.stack([np.stack([np.bincount(inv, weights=d[:, a] * d[:, b], minlength=k) for b in range(3)], 1)
+                    for a in range(3)], 1) / count[:, None, None]
+    lam, vec = np.linalg.eigh(cov)  # ascending: [:, 0] off the plane, [:, 1] across it
+    unit = vec[:, :, 0]
+    flat = (np.sqrt(np.maximum(lam[:, 0], 0)) <= tol) & (np.sqrt(np.maximum(lam[:, 1], 0)) >= width) \
+        & (count >= PART_MIN_POINTS)
+    q, nq = np.asarray(xyz[outside], np.float64), np.asarray(normals[outside], np.float64)
+    lo, hi = p.min(axis=0) - radius, p.max(axis=0) + radius
+    beyond = ~np.all((q >= lo) & (q <= hi), axis=1)
+    runs_on = np.zeros(k, bool)
+    for j in np.flatnonzero(flat):
+        on = np.flatnonzero((np.abs(nq @ unit[j]) >= NORMAL_AGREE) & (np.abs((q - centre[j]) @ unit[j]) <= tol))
+        if on.size < min_points:
+            continue
+        own = p[inv == j]
+        lab = cluster_labels(np.concatenate([own, q[on]]), radius)
+        joined = np.isin(lab[len(own):], lab[:len(own)]) & beyond[on]  # reached along the plane from the patch
+        runs_on[j] = int(joined.sum()) >= max(min_points, RUN_ON_SHARE * count[j])
+    return runs_on[inv]
+
+
 def split_labels(coarse: np.ndarray, fine: np.ndarray, min_points: int = 5) -> np.ndarray:
     """(M,) labels 0..R-1: each `coarse` component, or its pieces (its points' distinct `fine` labels) where
     they part it into instances (module docstring: SPLIT_SHARE, SPLIT_COVER, pieces of `min_points` at least)."""
