@@ -889,6 +889,29 @@ def test_in_box_keeps_the_points_inside_as_a_whole_row_test_does():
     np.testing.assert_array_equal(in_box(xyz, lo, hi, some), some[np.isin(some, want)])
 
 
+def test_box_points_read_a_slab_of_a_fused_cloud_and_agree_with_in_box_in_any_order():
+    """In fused order (voxel key, x first) a box query reads only the blocks of its x range; in random order
+    the bounds widen but the indices are the same; an empty range and boxes beyond the cloud give none."""
+    from ovaf_app.query.regions import X_BLOCK, XBlocks, box_points
+    from ovaf_app.scene.fusion import fused_order
+
+    rng = np.random.default_rng(8)
+    xyz = rng.uniform(-2, 2, (60_000, 3)).astype(np.float32)
+    fused = xyz[fused_order(xyz, 0.01)]
+    lo, hi = np.array([0.1, -0.5, -1.0], np.float32), np.array([0.4, 0.5, 1.0], np.float32)
+    for cloud in (fused, xyz):
+        blocks = XBlocks(cloud[:, 0])
+        want = in_box(cloud, lo, hi)
+        assert want.size > 100
+        np.testing.assert_array_equal(box_points(cloud, blocks, lo, hi), want)
+        for far in (5.0, -5.0):
+            assert box_points(cloud, blocks, lo + far, hi + far).size == 0
+    a, b = XBlocks(fused[:, 0]).span(0.1, 0.4)
+    assert (b - a) <= len(fused) * 0.3 / 4 + 2 * X_BLOCK  # the slab: 0.3 m of the cloud's 4 m, give or take a block
+    assert XBlocks(xyz[:, 0]).span(0.1, 0.4) == (0, len(xyz))  # random order: every block may hold such points
+    assert XBlocks(np.zeros(0, np.float32)).span(0.0, 1.0) == (0, 0)
+
+
 def test_sibling_threshold_lies_between_the_background_and_the_threshold():
     rng = np.random.default_rng(4)
     s = rng.normal(0.2, 0.01, 50000).astype(np.float32)

@@ -50,8 +50,8 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .intent import FITTING_AFFORDANCES, GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
-from .regions import (PART_MIN_POINTS, apart, best_part, cell_majority, continuing_surface, find_regions, in_box,
-                      strong_regions)
+from .regions import (PART_MIN_POINTS, XBlocks, apart, best_part, box_points, cell_majority, continuing_surface,
+                      find_regions, in_box, strong_regions)
 from ..scene.rooms import Room, read_rooms
 from .rooms import room_scope
 from .result import QueryResult, Region
@@ -233,6 +233,7 @@ class QueryEngine:
         self._described = vocab.described_parts(cache.meta, self.knowledge)  # description -> (object, part)
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
         self._desc_emb: np.ndarray | None = None  # unit text embeddings of the vocabulary's descriptions
+        self._xblocks: XBlocks | None = None  # the cloud's x-range index for box queries, on first need
         self._segments: np.ndarray | None = None  # the scene's geometric segments, on first need
         self._white: float | None = None  # the cloud's white reference (query/colour.py), on first colour word
         self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
@@ -587,7 +588,7 @@ class QueryEngine:
                 out.append(r)
                 continue
             p = xyz[idx]
-            near = in_box(xyz, p.min(axis=0) - BLEED_REACH_M, p.max(axis=0) + BLEED_REACH_M)
+            near = box_points(xyz, self._blocks(), p.min(axis=0) - BLEED_REACH_M, p.max(axis=0) + BLEED_REACH_M)
             patch = continuing_surface(xyz, normals, self._segments, idx, np.setdiff1d(near, idx), self.region_cell,
                                        tol, width=BLEED_WIDTH_VOXELS * self.store.voxel)
             if not patch.any():
@@ -707,13 +708,19 @@ class QueryEngine:
         xyz = self.cloud.xyz
         p = xyz[region.point_indices]
         lo, hi = p.min(axis=0) - HANDOVER_REACH_M, p.max(axis=0) + HANDOVER_REACH_M
-        near = in_box(xyz, lo, hi)
+        near = box_points(xyz, self._blocks(), lo, hi)
         cand = near[np.isin(self._decoded(near, every_entry=True), own)]
         if cand.size < PART_MIN_POINTS:
             return selected, region
         best = max(self._regions(s, cand, threshold), key=lambda r: len(r.point_indices))
         selected = np.union1d(np.setdiff1d(selected, region.point_indices, assume_unique=True), best.point_indices)
         return selected, best
+
+    def _blocks(self) -> XBlocks:
+        """The cloud's x-range index for box queries (regions.XBlocks), built on first need."""
+        if self._xblocks is None:
+            self._xblocks = XBlocks(self.cloud.xyz[:, 0])
+        return self._xblocks
 
     def _object_of(self, description: str) -> str:
         """The object a vocabulary description was written for ("" when unknown)."""

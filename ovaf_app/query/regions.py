@@ -121,6 +121,39 @@ def in_box(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray, idx: np.ndarray | No
     return idx
 
 
+X_BLOCK = 4096  # points per block of an XBlocks index
+
+
+class XBlocks:
+    """Where in a cloud's order the points with x in [lo, hi] can lie, from its blocks of X_BLOCK points: the
+    running maximum of x over the blocks up to each one and the minimum over the blocks from each one on. The
+    bounds are safe in any order and tight in a fused cloud's (ascending voxel key, x first: scene/fusion.py),
+    where a box query then reads the slab of its x range, not the whole cloud."""
+
+    def __init__(self, x: np.ndarray):
+        x = np.asarray(x)
+        self.n = len(x)
+        starts = np.arange(0, self.n, X_BLOCK)
+        if not self.n:
+            self.upto_max = self.from_min = np.zeros(0, np.float64)
+            return
+        self.upto_max = np.maximum.accumulate(np.maximum.reduceat(x, starts).astype(np.float64))
+        self.from_min = np.minimum.accumulate(np.minimum.reduceat(x, starts).astype(np.float64)[::-1])[::-1]
+
+    def span(self, lo: float, hi: float) -> tuple[int, int]:
+        """[start, stop) of the points that may have x in [lo, hi]: before it every block's points are below lo,
+        from it on above hi."""
+        first = int(np.searchsorted(self.upto_max, lo, "left"))
+        end = int(np.searchsorted(self.from_min, hi, "right"))
+        return min(first * X_BLOCK, self.n), min(max(end, first) * X_BLOCK, self.n)
+
+
+def box_points(xyz: np.ndarray, blocks: XBlocks, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """in_box(xyz, lo, hi) read from the slab `blocks` bounds: the same indices, ascending."""
+    a, b = blocks.span(float(lo[0]), float(hi[0]))
+    return in_box(xyz[a:b], lo, hi) + a
+
+
 def apart(xyz: np.ndarray, selected: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
     """(C,) bool per candidate point index: whether its component of the radius-grid graph of the selected
     and candidate points together holds no selected point. `selected`, `candidates`: disjoint point indices."""
