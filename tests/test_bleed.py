@@ -43,9 +43,8 @@ def _door_and_handle():
 
 
 def _flags(xyz, nrm, seg, region, reach=0.10):
-    lo, hi = xyz[region].min(axis=0) - reach, xyz[region].max(axis=0) + reach
-    outside = np.setdiff1d(in_box(xyz, lo, hi), region)
-    return continuing_surface(xyz, nrm, seg, region, outside, radius=0.03, tol=0.01, width=0.01)
+    return continuing_surface(xyz, nrm, seg, region, lambda lo, hi: in_box(xyz, lo, hi), reach, radius=0.03,
+                              tol=0.01, width=0.01)
 
 
 def test_the_door_patch_a_handle_bled_onto_is_a_continuing_surface():

@@ -68,6 +68,7 @@ DECODE_BLOCK = 1 << 16  # region points decoded to vocabulary entries at a time 
 DECODE_CANDIDATES = 8   # a region's points decode among this many entries nearest its mean feature
 RANKED_MEMO = 64  # point sets whose vocabulary cosines `_ranked` keeps (4096 indices each at most)
 BLEED_REACH_M = 0.10  # how far beyond a region a surface it bled onto is followed
+BLEED_MAX_REGIONS = 3  # regions on fittings, the largest by score mass, that the bleed cut looks at
 BLEED_PLANE_VOXELS = 1.0  # how far off a flat patch's plane a point still lies on it, in scene voxels
 BLEED_WIDTH_VOXELS = 1.0  # a flat patch's spread across its plane (std) of at least this, in voxels: a panel
 SIBLING_MAX_EXTENT = 2.0  # a further instance's box diagonal is at most this many times the best region's
@@ -569,9 +570,10 @@ class QueryEngine:
                 ) -> tuple[np.ndarray, list]:
         """(selection, regions) without the flat patches of surfaces that run on beyond a region of a fitting
         (a part whose entry's affordance is in intent.FITTING_AFFORDANCES: a handle pulled, a knob turned, a
-        button pressed), found by regions.continuing_surface within BLEED_REACH_M of the region. A fridge
-        handle's labels bleed onto the door around it, and score as the handle does, but the door's plane goes
-        on past the region while the handle stands off it. The rest of a cut region is parted into regions
+        button pressed; of those, the BLEED_MAX_REGIONS largest by score mass), found by
+        regions.continuing_surface within BLEED_REACH_M of the region. A fridge handle's labels bleed onto the
+        door around it, and score as the handle does, but the door's plane goes on past the region while the
+        handle stands off it. The rest of a cut region is parted into regions
         again; a region with fewer than PART_MIN_POINTS points off such patches is a patch, and leaves the
         answer, unless every region is one (a switch plate nearly flush with its wall)."""
         xyz, normals = self.cloud.xyz, self.cloud.normals
@@ -581,15 +583,17 @@ class QueryEngine:
         if self._segments is None:
             self._segments = ensure_segments(self.store)
         tol = max(BLEED_PLANE_VOXELS * self.store.voxel, MIN_REGION_CELL_M)
+        around = functools.partial(box_points, xyz, self._blocks())
+        fittings = [r for r in regions if len(r.point_indices) >= PART_MIN_POINTS
+                    and entries[self._ranked(r.point_indices, 1)[0][0]][0] in FITTING_AFFORDANCES]
+        looked = {id(r) for r in sorted(fittings, key=lambda r: -r.score)[:BLEED_MAX_REGIONS]}
         out, drop, patches = [], [], []
         for r in regions:
             idx = r.point_indices
-            if len(idx) < PART_MIN_POINTS or entries[self._ranked(idx, 1)[0][0]][0] not in FITTING_AFFORDANCES:
+            if id(r) not in looked:
                 out.append(r)
                 continue
-            p = xyz[idx]
-            near = box_points(xyz, self._blocks(), p.min(axis=0) - BLEED_REACH_M, p.max(axis=0) + BLEED_REACH_M)
-            patch = continuing_surface(xyz, normals, self._segments, idx, np.setdiff1d(near, idx), self.region_cell,
+            patch = continuing_surface(xyz, normals, self._segments, idx, around, BLEED_REACH_M, self.region_cell,
                                        tol, width=BLEED_WIDTH_VOXELS * self.store.voxel)
             if not patch.any():
                 out.append(r)

@@ -32,6 +32,8 @@ cell's points (`cell_majority`: a point decoding to the part amid a door panel's
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import torch
 from scipy.sparse import coo_matrix
@@ -173,19 +175,21 @@ RUN_ON_SHARE = 0.5       # ... and at least this share of the patch's own points
 
 
 def continuing_surface(xyz: np.ndarray, normals: np.ndarray, segments: np.ndarray, region: np.ndarray,
-                       outside: np.ndarray, radius: float, tol: float, width: float = 0.0,
-                       min_points: int = CONTINUE_MIN_POINTS) -> np.ndarray:
+                       around: Callable[[np.ndarray, np.ndarray], np.ndarray], reach: float, radius: float,
+                       tol: float, width: float = 0.0, min_points: int = CONTINUE_MIN_POINTS) -> np.ndarray:
     """(M,) bool per point of `region` (point indices): whether its geometric segment (`segments`, per cloud
     point), within the region, is a flat patch of a surface that runs on beyond the region.
     - flat: PART_MIN_POINTS points or more, spread at most `tol` off their best plane (least principal axis)
       and at least `width` across it (middle axis): a panel, not the narrow face of a bar;
-    - runs on: at least `min_points`, and RUN_ON_SHARE of the patch's points, of the `outside` points (point
-      indices, none in the region) lie within `tol` of the patch's plane with normals along it (NORMAL_AGREE),
-      are reached from the patch along them (`radius`-grid components) and lie more than `radius` outside the
-      region's box.
+    - runs on: at least `min_points`, and RUN_ON_SHARE of the patch's points, of the points outside the region
+      within `reach` of its box (`around(lo, hi)`: the point indices in a box, as in_box) lie within `tol` of
+      the patch's plane with normals along it (NORMAL_AGREE), are reached from the patch (a `radius`-grid
+      component of the region's flat patches and the outside points on their planes) and lie more than
+      `radius` outside the region's box.
+    The box is read only when the region has a flat patch.
     The patch of a door a handle's labels bled onto, not the handle standing off it."""
-    region, outside = np.asarray(region, np.int64), np.asarray(outside, np.int64)
-    if region.size == 0 or outside.size == 0:
+    region = np.asarray(region, np.int64)
+    if region.size == 0:
         return np.zeros(region.size, bool)
     ids, inv = np.unique(segments[region], return_inverse=True)
     inv = inv.reshape(-1)
@@ -200,18 +204,30 @@ def continuing_surface(xyz: np.ndarray, normals: np.ndarray, segments: np.ndarra
     unit = vec[:, :, 0]
     flat = (np.sqrt(np.maximum(lam[:, 0], 0)) <= tol) & (np.sqrt(np.maximum(lam[:, 1], 0)) >= width) \
         & (count >= PART_MIN_POINTS)
+    if not flat.any():
+        return np.zeros(region.size, bool)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    outside = np.setdiff1d(around(lo - reach, hi + reach), region)
     q, nq = np.asarray(xyz[outside], np.float64), np.asarray(normals[outside], np.float64)
-    lo, hi = p.min(axis=0) - radius, p.max(axis=0) + radius
+    lo, hi = lo - radius, hi + radius
     beyond = ~np.all((q >= lo) & (q <= hi), axis=1)
-    runs_on = np.zeros(k, bool)
-    for j in np.flatnonzero(flat):
-        on = np.flatnonzero((np.abs(nq @ unit[j]) >= NORMAL_AGREE) & (np.abs((q - centre[j]) @ unit[j]) <= tol))
-        if on.size < min_points:
-            continue
-        own = p[inv == j]
-        lab = cluster_labels(np.concatenate([own, q[on]]), radius)
-        joined = np.isin(lab[len(own):], lab[:len(own)]) & beyond[on]  # reached along the plane from the patch
-        runs_on[j] = int(joined.sum()) >= max(min_points, RUN_ON_SHARE * count[j])
+    fl = np.flatnonzero(flat)
+    on = (np.abs(nq @ unit[fl].T) >= NORMAL_AGREE) \
+        & (np.abs(q @ unit[fl].T - np.einsum("ij,ij->i", centre[fl], unit[fl])) <= tol)  # (Q, F): on j's plane
+    qi, fj = np.nonzero(on)
+    if qi.size < min_points:
+        return np.zeros(region.size, bool)
+    # one grid-component pass over the panels' points and the outside points on any panel's plane: a panel
+    # reaches the outside points on its plane that share a component with one of its points
+    used = np.unique(qi)
+    keep = flat[inv]
+    lab = cluster_labels(np.concatenate([p[keep], q[used]]), radius)
+    own, beyond_lab = lab[:int(keep.sum())], lab[int(keep.sum()):]
+    span = int(lab.max()) + 1
+    reach_keys = np.unique(inv[keep].astype(np.int64) * span + own)  # (panel, component) pairs
+    seg = fl[fj]
+    hit = np.isin(seg * span + beyond_lab[np.searchsorted(used, qi)], reach_keys) & beyond[qi]
+    runs_on = flat & (np.bincount(seg[hit], minlength=k) >= np.maximum(min_points, RUN_ON_SHARE * count))
     return runs_on[inv]
 
 
