@@ -59,8 +59,9 @@ def test_the_door_patch_a_handle_bled_onto_is_a_continuing_surface():
 
 
 def test_a_surface_that_ends_with_the_region_or_is_narrow_is_kept():
-    """The whole door (nothing beyond it) is kept; so is a strip of it narrower than `width` across, and a
-    patch whose surroundings are off its plane (the door moved 3 cm back beyond the region)."""
+    """The whole door (nothing beyond it) is kept; so is a strip of it narrower than `width` across, a patch
+    whose surroundings are off its plane (the door moved 3 cm back beyond the region), and a door that runs on
+    only by a small tab."""
     xyz, nrm, seg, door, handle = _door_and_handle()
     assert not _flags(xyz, nrm, seg, door).any()
     d = xyz[door]
@@ -72,6 +73,16 @@ def test_a_surface_that_ends_with_the_region_or_is_narrow_is_kept():
     stepped[rest, 1] += 0.03
     assert not _flags(stepped, nrm, seg, patch).any()
     assert _flags(xyz, nrm, seg, patch).all()
+    # The left 0.8 m of the door with a tab of two rows of 6 points running on to its right (6 of them more
+    # than a cell beyond): fewer than half of any segment's points, so the door does not run on; with the
+    # rest of the door there it does.
+    left = door[d[:, 0] <= 0.8 + 1e-6]
+    tab = np.array([(0.81 + STEP * i, 0.0, z) for i in range(6) for z in (0.50, 0.51)], np.float32)
+    small = np.concatenate([xyz[left], tab])
+    small_nrm = np.tile(np.array([0.0, -1.0, 0.0], np.float32), (len(small), 1))
+    small_seg = np.concatenate([seg[left], np.full(len(tab), 999, np.int32)])
+    assert not _flags(small, small_nrm, small_seg, np.arange(len(left))).any()
+    assert _flags(xyz, nrm, seg, left)[xyz[left, 0] < 0.8 - 1e-6].all()  # x = 0.8: a one-column segment, no panel
 
 
 @pytest.fixture(scope="module")
