@@ -21,6 +21,8 @@ import re
 
 import numpy as np
 
+from ..render.colors import srgb_to_linear
+
 # sRGB prototypes of the colour names an instruction may use (CSS's values where CSS names the colour;
 # brown is CSS's "saddlebrown": CSS's "brown" is a dark red).
 COLOURS: dict[str, tuple[int, int, int]] = {
@@ -68,8 +70,7 @@ def named_colours(text: str) -> list[str]:
     return out
 
 
-_LINEAR = np.where(np.arange(256) / 255.0 <= 0.04045, np.arange(256) / 255.0 / 12.92,
-                   ((np.arange(256) / 255.0 + 0.055) / 1.055) ** 2.4)
+_LINEAR = srgb_to_linear(np.arange(256, dtype=np.uint8)).astype(np.float64)  # sRGB byte -> linear, a table
 
 
 def _linear(rgb: np.ndarray) -> np.ndarray:
