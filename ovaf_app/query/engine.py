@@ -573,9 +573,9 @@ class QueryEngine:
         button pressed; of those, the BLEED_MAX_REGIONS largest by score mass), found by
         regions.continuing_surface within BLEED_REACH_M of the region. A fridge handle's labels bleed onto the
         door around it, and score as the handle does, but the door's plane goes on past the region while the
-        handle stands off it. The rest of a cut region is parted into regions
-        again; a region with fewer than PART_MIN_POINTS points off such patches is a patch, and leaves the
-        answer, unless every region is one (a switch plate nearly flush with its wall)."""
+        handle stands off it. The rest of a cut region is parted into regions again; a region with fewer than
+        PART_MIN_POINTS points off such patches is a patch, and leaves the answer, unless every region is one
+        (a switch plate nearly flush with its wall)."""
         xyz, normals = self.cloud.xyz, self.cloud.normals
         entries, tables = self._vocabulary()
         if normals is None or not len(normals) or not tables:
@@ -650,7 +650,8 @@ class QueryEngine:
             best_share.setdefault(name, c[i])
             keep.append(i)
         if len(keep) < len(order):
-            gone = np.concatenate([regions[i].point_indices for i in order if i not in set(keep)])
+            kept = set(keep)
+            gone = np.concatenate([regions[i].point_indices for i in order if i not in kept])
             selected = np.setdiff1d(selected, gone, assume_unique=True)
         return selected, [regions[i] for i in keep]
 

@@ -209,8 +209,8 @@ def continuing_surface(xyz: np.ndarray, normals: np.ndarray, segments: np.ndarra
     lo, hi = p.min(axis=0), p.max(axis=0)
     outside = np.setdiff1d(around(lo - reach, hi + reach), region)
     q, nq = np.asarray(xyz[outside], np.float64), np.asarray(normals[outside], np.float64)
-    lo, hi = lo - radius, hi + radius
-    beyond = ~np.all((q >= lo) & (q <= hi), axis=1)
+    beyond = np.ones(len(q), bool)
+    beyond[in_box(q, lo - radius, hi + radius)] = False
     fl = np.flatnonzero(flat)
     on = (np.abs(nq @ unit[fl].T) >= NORMAL_AGREE) \
         & (np.abs(q @ unit[fl].T - np.einsum("ij,ij->i", centre[fl], unit[fl])) <= tol)  # (Q, F): on j's plane
