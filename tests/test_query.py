@@ -99,6 +99,21 @@ def test_threshold_without_peak_falls_back_to_quantile():
     assert 0.005 < len(sel.indices) / len(s) < 0.015
 
 
+def test_fallback_selects_about_an_objects_size_on_a_large_scene():
+    # 1 % of a floor's 1.2 M points would be a dozen objects' worth: the fallback keeps fallback_points.
+    s = np.random.default_rng(4).normal(0.3, 0.05, 1_200_000).astype(np.float32)
+    from dataclasses import replace
+
+    from ovaf_app.query.threshold import ThresholdConfig
+    cfg = ThresholdConfig()
+    sel = select(s, cfg=cfg)
+    assert sel.mode == "fallback"
+    assert abs(len(sel.indices) - cfg.fallback_points) <= 2
+    assert sel.threshold == pytest.approx(np.quantile(s, 1 - cfg.fallback_points / len(s)), abs=1e-4)
+    uncapped = select(s, cfg=replace(cfg, fallback_points=0))
+    assert 0.0099 < len(uncapped.indices) / len(s) < 0.0101
+
+
 def test_long_score_vectors_find_the_exact_quantile_among_a_few_bins():
     """_quantile narrows long vectors to a histogram window; it must give np.quantile's value bit for bit, at the
     ends of the range, on ties, with non-finite scores, and where a window reaches either end."""

@@ -17,7 +17,9 @@ Automatic threshold (paper sec. 3.3: "the last prominent peak in the histogram o
 Further instances (`sibling_threshold`): a lower threshold, `share` of the way from the background level
 (the median score) up to the answer's threshold, below which no point is another instance of the answer.
 Fallback (mode "fallback"), never an exception: when there is no such peak, the `fallback_quantile`
-quantile of the finite scores. Constant or all-NaN scores select nothing. NaN scores are never selected.
+quantile of the finite scores, raised so that at most `fallback_points` points lie above it: nothing stands
+out, and what is answered is about an object's size however large the scene (a floor of rooms). Constant or
+all-NaN scores select nothing. NaN scores are never selected.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ class ThresholdConfig:
     min_peak_fraction: float = 0.0    # ... and at least this share of the finite points (0: parts are tiny)
     max_fraction: float = 0.4         # a "peak" that selects more than this is the background
     fallback_quantile: float = 0.99
+    fallback_points: int = 4000       # ... and at most this many points above the fallback (0: no cap)
     anchor: str = "valley"            # "valley" or "peak"
     valley_prominence: float = 0.3    # peaks that bound a valley (lower than `prominence`: any real bump)
     range_quantile: float = 0.0       # histogram over [this quantile, max] (0 = [min, max])
@@ -125,7 +128,16 @@ def auto_threshold(scores: np.ndarray, cfg: ThresholdConfig | None = None) -> tu
         if mass > cfg.max_fraction * n:
             break  # reached the background's mode: no answer bump above it
         return thr, "auto"
-    return _quantile(scores, cfg.fallback_quantile), "fallback"
+    return _quantile(scores, fallback_quantile(cfg, n)), "fallback"
+
+
+def fallback_quantile(cfg: ThresholdConfig, n: int) -> float:
+    """The quantile a fallback thresholds `n` finite scores at: `fallback_quantile`, or higher where more than
+    `fallback_points` points would lie above it."""
+    q = float(cfg.fallback_quantile)
+    if cfg.fallback_points > 0 and n > 1:
+        q = max(q, 1.0 - cfg.fallback_points / n)
+    return q
 
 
 def prominent_peaks(x: np.ndarray, min_prominence: float) -> tuple[np.ndarray, np.ndarray]:
