@@ -174,6 +174,7 @@ class QueryEngine:
         if cache.num_points != len(cloud):
             raise InputError(where, f"has {cache.num_points} points, scene cloud has {len(cloud)}")
         self.config = config
+        self._segments: np.ndarray | None = None  # the scene's geometric segments, kept once loaded
         self.smoothing = float(config.segment_alpha)
         self.observed = float(config.observed_weight)
         ready = self._prepared(store, cache, prepared_from) if prepared_from is not None else None
@@ -184,7 +185,7 @@ class QueryEngine:
                 cache = FeatureCache({h: hf for h, hf in cache.heads.items() if not h.startswith(OBSERVED_PREFIX)},
                                      dict(cache.meta))
             if self.smoothing > 0:
-                seg = ensure_segments(store)
+                seg = self._segments = ensure_segments(store)
                 cache = FeatureCache({h: HeadFeatures(hf.basis, smooth_coefficients(hf.coef, seg, self.smoothing))
                                       for h, hf in cache.heads.items()}, dict(cache.meta))
             cache, self._column_weights = _with_observations(cache, self.observed)
@@ -235,7 +236,6 @@ class QueryEngine:
         self._ranked_memo: dict[bytes, np.ndarray] = {}  # sampled point indices -> cosines with the vocabulary
         self._desc_emb: np.ndarray | None = None  # unit text embeddings of the vocabulary's descriptions
         self._xblocks: XBlocks | None = None  # the cloud's x-range index for box queries, on first need
-        self._segments: np.ndarray | None = None  # the scene's geometric segments, on first need
         self._white: float | None = None  # the cloud's white reference (query/colour.py), on first colour word
         self._scratch_scores = threading.local()  # _scratch's kept array, one per thread answering
         self._vocabulary()  # part of loading: the first query should not pay for naming regions
@@ -249,7 +249,7 @@ class QueryEngine:
         if got is None:
             check_finite(fpath, cache)
             try:
-                seg = ensure_segments(store) if self.smoothing > 0 else None
+                seg = self._segments = ensure_segments(store) if self.smoothing > 0 else None
                 prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key,
                                         quantise=prepared.quantised(fpath))
             except OSError:
@@ -618,8 +618,10 @@ class QueryEngine:
         - c: the share of the region's points in the colours the instruction names (query/colour.py,
           QueryConfig.colour_rank). It counts only when some region reaches COLOUR_MIN_SHARE; below that, the
           capture does not show the colour.
-        A region then leaves the answer when a region ranked before it names the same (object, part) and its
-        colour share is below COLOUR_KEEP_SHARE of that region's: the red marker, for "the black marker"."""
+        A region then leaves the answer when its colour share is below COLOUR_KEEP_SHARE of that of a region
+        ranked before it that names the same (object, part) or another object: the red marker for "the black
+        marker", the banana for "the red fruit". Another part of that region's object stays (the blue cap of
+        "the green bottle")."""
         entries, tables = self._vocabulary()
         weight = np.array([r.score for r in regions], np.float64)
         named = [self._ranked(r.point_indices, 1)[0][0] for r in regions] if tables else []
@@ -645,7 +647,8 @@ class QueryEngine:
         keep, best_share = [], {}
         for i in order:
             name = self._entry_name(entries[named[i]][1])
-            if name in best_share and c[i] < COLOUR_KEEP_SHARE * best_share[name]:
+            rivals = [v for k, v in best_share.items() if k == name or not _same_object(k, name)]
+            if rivals and c[i] < COLOUR_KEEP_SHARE * max(rivals):
                 continue
             best_share.setdefault(name, c[i])
             keep.append(i)
@@ -828,6 +831,13 @@ class QueryEngine:
         aff, desc, sf3d = self._vocabulary()[0][best[0][0]]
         known = self._described.get(desc)
         return aff, sf3d, vocab.part_name(*known) if known else ""
+
+
+def _same_object(a: tuple[str, str] | str, b: tuple[str, str] | str) -> bool:
+    """Whether two vocabulary names (object, part) are parts of one object (a bare description: only itself)."""
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return a[0] == b[0]
+    return a == b
 
 
 def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:
