@@ -137,3 +137,29 @@ def test_bad_project_files_are_one_line_errors_naming_the_file(tmp_path, capsys,
     assert main(["ingest", "--synthetic", "kitchen", "--out", str(out), "--config", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.toml" in err[0] and needle in err[0] and not out.exists()
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[field]\nlevels = 2.5\n", "levels must be a whole number, got 2.5"),
+    ("[field]\nlevels = \"6\"\n", "levels must be a number, got '6'"),
+    ("[field]\nsymmetric = 1\n", "symmetric must be true or false, got 1"),
+    ("[field]\nema_decay = true\n", "ema_decay must be a number, got True"),
+])
+def test_field_tables_are_read_by_the_query_tables_rule(tmp_path, capsys, text, needle):
+    """A [field] value of the wrong type is an error, as in [query]: never truncated (2.5 levels) or parsed
+    from a string."""
+    from ovaf_app.field.config import FieldConfig
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    with pytest.raises(InputError) as exc:
+        FieldConfig.from_file(bad)
+    assert needle in str(exc.value) and "bad.toml" in str(exc.value)
+    out = tmp_path / "scene"
+    assert main(["ingest", "--synthetic", "kitchen", "--out", str(out), "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.toml" in err[0] and needle in err[0] and not out.exists()
+    good = tmp_path / "good.toml"
+    good.write_text("[field]\nlevels = 5.0\nlr = 1\n")
+    cfg = FieldConfig.from_file(good)
+    assert cfg.levels == 5 and type(cfg.levels) is int and cfg.lr == 1.0 and type(cfg.lr) is float

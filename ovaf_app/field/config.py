@@ -13,6 +13,7 @@ from typing import Any
 from ..errors import InputError
 from ..io_read import read_config_file
 from ..registry import Registry
+from ..typed import typed_values
 
 MAX_LOG2_TABLE = 22  # FieldConfig.for_scene grows the hash tables up to 2^22 rows a level
 
@@ -197,13 +198,7 @@ class FieldConfig:
         base = preset or base
         try:
             cfg = FieldConfig.from_preset(str(base))
-            typed = {}
-            for k, v in d.items():
-                t = type(getattr(cfg, k))
-                if t is bool and not isinstance(v, bool):
-                    raise ValueError(f"{k} must be true/false")
-                typed[k] = t(v) if t in (int, float) and not isinstance(v, bool) else v
-            return replace(cfg, **typed)
+            return replace(cfg, **typed_values(cfg, d))
         except (ValueError, TypeError) as exc:
             raise InputError(where, f"bad field config ({exc})") from None
 

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
 from ..errors import OvafError
+from ..typed import typed_values
 from .threshold import ThresholdConfig
 
 
@@ -121,18 +122,8 @@ class QueryConfig:
 
 
 def _typed(defaults: Any, table: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """`table`'s values checked against the types of `defaults`' fields: true/false for a flag, a number for a
-    number (an integer where the default is one), as the TOML file must write them."""
-    out = {}
-    for k, v in table.items():
-        t = type(getattr(defaults, k))
-        if t is bool and not isinstance(v, bool):
-            raise OvafError(f"{where}: {k} must be true or false, got {v!r}")
-        if t in (int, float):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise OvafError(f"{where}: {k} must be a number, got {v!r}")
-            if t is int and v != int(v):
-                raise OvafError(f"{where}: {k} must be a whole number, got {v!r}")
-            v = t(v)
-        out[k] = v
-    return out
+    """`table`'s values checked against the types of `defaults`' fields (ovaf_app/typed.py)."""
+    try:
+        return typed_values(defaults, table)
+    except ValueError as exc:
+        raise OvafError(f"{where}: {exc}") from None
