@@ -22,7 +22,7 @@ from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
-from ovaf_app.query.intent import is_handover, names_a_thing, names_part
+from ovaf_app.query.intent import instrument_text, is_handover, names_a_thing, names_part
 from ovaf_app.query.regions import (PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, in_box,
                                     strong_regions)
 from ovaf_app.query.result import Region
@@ -975,6 +975,24 @@ def test_engine_cuts_a_region_holding_two_parts_to_the_one_the_instruction_prefe
     np.testing.assert_array_equal(manual.selected, whole.selected)
     with pytest.raises(OvafError, match="refine_parts"):
         QueryConfig(refine_parts="yes")
+
+
+def test_something_to_act_with_at_a_place_is_scored_without_the_place(oracle):
+    """"I need something to write on the board" asks for the thing to write with: the board is where it is used.
+    The engine scores the rewritten text (its scores are those of "... to write with") and answers with it."""
+    for text, want in (("I need something to write on the board", "I need something to write with"),
+                       ("Is there anything to draw at the whiteboard?", "Is there anything to draw with"),
+                       ("I want something to hang on the wall", "I want something to hang"),
+                       ("give me something to put the flowers in", None), ("something to sit on", None),
+                       ("write on the board", None), ("give me something to eat", None)):
+        assert instrument_text(text) == (want or text), text
+    store, cache, _ = oracle
+    eng = QueryEngine.from_cache(store, cache)
+    asked, rewritten, place = eng.run(["I need something to write on the board", "I need something to write with",
+                                       "write on the board"])
+    np.testing.assert_allclose(asked.scores, rewritten.scores, atol=1e-6)
+    assert np.abs(asked.scores - place.scores).max() > 0.01
+    np.testing.assert_array_equal(asked.selected, rewritten.selected)
 
 
 def test_a_hand_over_request_lets_the_grasping_parts_compete_first():

@@ -49,7 +49,8 @@ from ..scene.segments import ensure_segments, smooth_coefficients
 from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
-from .intent import FITTING_AFFORDANCES, GRASP_AFFORDANCES, HANDOVER_REACH_M, is_handover, names_a_thing, names_part
+from .intent import (FITTING_AFFORDANCES, GRASP_AFFORDANCES, HANDOVER_REACH_M, instrument_text, is_handover,
+                     names_a_thing, names_part)
 from .regions import (PART_MIN_POINTS, XBlocks, apart, best_part, box_points, cell_majority, continuing_surface,
                       find_regions, in_box, strong_regions)
 from ..scene.rooms import Room, read_rooms
@@ -388,7 +389,7 @@ class QueryEngine:
 
     def _answer(self, texts: list[str], threshold: float | None, top_k: int | None, targets: bool,
                 keep_heads: bool) -> list[QueryResult]:
-        scoped = [room_scope(t, self.rooms) for t in texts]
+        scoped = [(instrument_text(t), room) for t, room in (room_scope(t, self.rooms) for t in texts)]
         all_scores, heads, shared_ms = self.scores([t for t, _ in scoped], keep_heads)
         xyz, normals = self.cloud.xyz, self.cloud.normals
         results = []
@@ -421,7 +422,7 @@ class QueryEngine:
             if automatic and regions and self.config.cut_bleed:
                 sel.indices, regions = self._unbled(s, sel.indices, regions, sel.threshold)
             if automatic and len(regions) > 1:
-                sel.indices, regions = self._reranked(text, sel.indices, regions)
+                sel.indices, regions = self._reranked(scoped[j][0], sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:

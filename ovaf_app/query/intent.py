@@ -7,6 +7,9 @@ names a part ("the fridge door", "the scissor blades": `names_part`) is answered
 names the whole thing also gets the thing's other parts near its best region (a kettle's handle scores below
 its body for "the kettle").
 
+A request for something to act with at a named place ("I need something to write on the board") asks for the
+unnamed instrument, not the place: it is scored as "I need something to write with" (`instrument_text`).
+
 A hand-over request ("give me the knife", "hand me the scissors, please", "bring me a cup") is answered at a
 part a gripper holds: where a region's points decode to several parts (regions.best_part), only the parts with
 a grasping affordance (GRASP_AFFORDANCES: the knife's handle, not its blade) compete when the region has one,
@@ -51,3 +54,24 @@ def names_part(text: str, part: str) -> bool:
     "faucet" names "faucet_handle")."""
     said = {_stem(w) for w in re.findall(r"[a-z]+", str(text).lower())}
     return any(_stem(w) in said for w in re.findall(r"[a-z]+", str(part).lower().replace("_", " ")))
+
+
+_INSTRUMENT = re.compile(r"\b(something|anything)\s+to\s+([a-z]+)\s+(?:on|onto|at)\s+"
+                         r"(?:the|a|an|this|that|my|your|our)\s+[a-z][a-z -]*$", re.IGNORECASE)
+
+
+# verbs whose unnamed thing is what is placed, not an instrument: "something to hang on the wall"
+PLACING_VERBS = frozenset({"put", "place", "set", "hang", "stand", "sit", "lie", "lay", "lean", "keep", "store",
+                           "leave", "rest", "stick", "pin", "mount", "step", "climb"})
+
+
+def instrument_text(text: str) -> str:
+    """The text to score for `text`: a closing "something / anything to VERB on / onto / at the PLACE" loses the
+    place, which is where the asked-for thing is used, not the answer: "... to write with" (an instrument), or
+    "... to hang" for PLACING_VERBS (the thing placed). Any other text is unchanged."""
+    t = " ".join(str(text).split()).rstrip(" .!?")
+    m = _INSTRUMENT.search(t)
+    if m is None:
+        return text
+    verb = m.group(2)
+    return f"{t[:m.start()]}{m.group(1)} to {verb}" + ("" if verb.lower() in PLACING_VERBS else " with")
