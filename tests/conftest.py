@@ -148,3 +148,12 @@ def trained_kitchen(tmp_path_factory) -> tuple[Path, Path]:
             else:
                 os.environ[k] = v
     return scene, field
+
+
+@pytest.fixture(scope="module")
+def tabletop(tmp_path_factory):
+    """The coloured tabletop scene (render/testscene.py: white mug, green bottle with a blue cap)."""
+    from ovaf_app.render.testscene import make_scene
+    from ovaf_app.scene.store import SceneStore
+
+    return SceneStore(make_scene(tmp_path_factory.mktemp("tabletop") / "scene", n_points=8000))

@@ -9,9 +9,6 @@ from ovaf_app.query.colour import COLOURS, SHADES, colour_classes, colour_share,
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 
-from ovaf_app.render.testscene import make_scene
-from ovaf_app.scene.store import SceneStore
-
 from test_query import _designed_cosines
 
 NAMES = list(COLOURS)
@@ -64,12 +61,6 @@ def test_colour_share_counts_the_named_colours_points():
     assert colour_share(rgb, ["blue"], 1.0) == 0.0 and colour_share(rgb[:0], ["red"], 1.0) == 0.0
 
 
-@pytest.fixture(scope="module")
-def tabletop(tmp_path_factory):
-    """The coloured tabletop scene (render/testscene.py: white mug, green bottle with a blue cap)."""
-    return SceneStore(make_scene(tmp_path_factory.mktemp("tabletop") / "scene", n_points=8000))
-
-
 def test_the_named_colour_picks_the_instance_and_drops_the_others(tabletop):
     """The tabletop's white mug body and green bottle body both decode as the bottle's body and score alike:
     two instances of one part, the bottle (more points) first by score mass. "The white bottle" answers the
@@ -111,3 +102,4 @@ def test_another_object_in_another_colour_leaves_but_the_things_own_parts_stay(t
     assert set(np.unique(pid[got[20.0].selected])) == {4, 5}
     assert sorted(int(pid[r.point_indices[0]]) for r in got[20.0].regions) == [4, 5]
     assert int(pid[got[20.0].regions[0].point_indices[0]]) == 4
+

@@ -1035,3 +1035,30 @@ def test_a_hand_over_request_on_a_blade_answers_at_the_same_objects_handle(oracl
     assert set(np.unique(pid[plain.selected])) == {0}                  # the threshold keeps the blade alone
     np.testing.assert_array_equal(handover.selected, np.flatnonzero(pid == 1))
     assert handover.regions[0].target.part == "knife handle"
+
+
+def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
+    """The mug body decodes as the cabinet's knob (its description) and the drawer front as the cabinet's front:
+    two regions of one object, scored alike. "Pull the knob to open it" ranks the knob first and acts on
+    it alone; with one_part false, or asked as a bare noun phrase, the front stays too."""
+    store = tabletop
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(9)
+    cos = np.where(np.isin(pid, [0, 2]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    desc = [p["description"] for p in store.gt_parts()]
+    desc[0] = desc[3]
+    got = {}
+    for text in ("pull the knob to open it", "the cabinet knob"):
+        cache = _designed_cosines(store, text, cos, desc, parts=True)
+        for one in (True, False):
+            cfg = QueryConfig(segment_alpha=0, weak_region_share=0.0, one_part=one)
+            got[text, one] = QueryEngine.from_cache(store, cache, cfg).run([text])[0]
+    assert all(r.mode == "auto" for r in got.values())
+    acted = got["pull the knob to open it", True]
+    assert [set(np.unique(pid[r.point_indices])) for r in acted.regions] == [{0}]
+    np.testing.assert_array_equal(acted.selected, np.flatnonzero(pid == 0))
+    for key in (("pull the knob to open it", False), ("the cabinet knob", True)):
+        assert set(np.unique(pid[got[key].selected])) == {0, 2}, key
+        assert {int(pid[r.point_indices[0]]) for r in got[key].regions} == {0, 2}, key
+    with pytest.raises(OvafError, match="one_part"):
+        QueryConfig(one_part=1)

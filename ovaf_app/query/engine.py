@@ -423,6 +423,8 @@ class QueryEngine:
                 sel.indices, regions = self._unbled(s, sel.indices, regions, sel.threshold)
             if automatic and len(regions) > 1:
                 sel.indices, regions = self._reranked(scoped[j][0], sel.indices, regions)
+                if self.config.one_part and not grasp and not names_a_thing(text):
+                    sel.indices, regions = self._one_part(sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -658,6 +660,23 @@ class QueryEngine:
             gone = np.concatenate([regions[i].point_indices for i in order if i not in kept])
             selected = np.setdiff1d(selected, gone, assume_unique=True)
         return selected, [regions[i] for i in keep]
+
+    def _one_part(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) of an action instruction without the regions of the best region's object that
+        decode to another of its parts: one acts on one part ("start the microwave": its buttons, not its
+        handle scoring alike). Other objects, and other instances of the part, stay."""
+        if len(regions) < 2 or not self._vocabulary()[1]:
+            return selected, regions
+        names = [self._part_of(r.point_indices) for r in regions]
+        top = names[0]
+        if not isinstance(top, tuple):
+            return selected, regions
+        gone = {i for i, n in enumerate(names) if isinstance(n, tuple) and n[0] == top[0] and n != top}
+        if not gone:
+            return selected, regions
+        drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
+        return (np.setdiff1d(selected, drop, assume_unique=True),
+                [r for i, r in enumerate(regions) if i not in gone])
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
