@@ -1062,3 +1062,24 @@ def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
         assert {int(pid[r.point_indices[0]]) for r in got[key].regions} == {0, 2}, key
     with pytest.raises(OvafError, match="one_part"):
         QueryConfig(one_part=1)
+
+
+def test_an_action_drops_another_object_whose_description_is_far_from_it(tabletop):
+    """The cabinet's knob and the bottle's body score alike, the bottle five times heavier. "Pull the knob to open
+    it" ranks the knob first by its description; the bottle, whose description ("pour water") is far from the
+    instruction, leaves the answer with text_keep 0.01 and stays with 0."""
+    store = tabletop
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(10)
+    cos = np.where(np.isin(pid, [3, 4]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    text = "pull the knob to open it"
+    cache = _designed_cosines(store, text, cos, parts=True)
+    got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, weak_region_share=0.0,
+                                                               text_keep=k)).run([text])[0] for k in (0.0, 0.01)}
+    assert all(r.mode == "auto" for r in got.values())
+    assert set(np.unique(pid[got[0.0].selected])) == {3, 4}
+    assert int(pid[got[0.0].regions[0].point_indices[0]]) == 3
+    assert [set(np.unique(pid[r.point_indices])) for r in got[0.01].regions] == [{3}]
+    np.testing.assert_array_equal(got[0.01].selected, np.flatnonzero(pid == 3))
+    with pytest.raises(OvafError, match="text_keep"):
+        QueryConfig(text_keep=2.0)

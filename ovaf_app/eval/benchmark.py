@@ -59,7 +59,8 @@ ENGINE_ABLATIONS = {"field_only": ("full", {"observed_weight": 0.0}),
                     "fusion_no_segment_prior": ("fusion", {"segment_alpha": 0.0, "refine_parts": False,
                                                            "weak_region_share": 0.0, "sibling_share": 1.0,
                                                            "text_rank": 0.0, "colour_rank": 0.0,
-                                                           "cut_bleed": False, "one_part": False})}
+                                                           "cut_bleed": False, "one_part": False,
+                                                           "text_keep": 0.0})}
 METHODS = (VARIANTS.names() + ("field_only", "no_segment_prior", "field_only_no_segment_prior", "no_part_cut",
                                "weak_regions_kept")
            + BASELINES + ("fusion_no_segment_prior",))

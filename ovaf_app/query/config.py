@@ -68,6 +68,11 @@ class QueryConfig:
     exp(text_rank * (its text cosine - the best region's)), so a button described as starting the microwave
     outranks the microwave's larger handle for "start the microwave" (engine._reranked). >= 0; 0 ranks by
     score mass alone."""
+    text_keep: float = 0.01
+    """An automatic answer to an action instruction (not a bare noun phrase, not a hand-over) drops another
+    object's region whose text factor, exp(text_rank * (its text cosine - the best region's)), is below this:
+    the keyboard that outweighs the mouse for "click with the mouse" (engine._one_part, with one_part). In
+    0..1; 0 keeps them."""
     colour_rank: float = 20.0
     """How strongly an automatic answer's regions are ranked by the colours the instruction names ("the teal
     bottle"): a region's rank weight is also multiplied by exp(colour_rank * (its colour share - the best
@@ -78,7 +83,7 @@ class QueryConfig:
     """The automatic threshold's histogram rule (query/threshold.py)."""
 
     def __post_init__(self) -> None:
-        for name in ("segment_alpha", "observed_weight", "weak_region_share", "sibling_share"):
+        for name in ("segment_alpha", "observed_weight", "weak_region_share", "sibling_share", "text_keep"):
             v = getattr(self, name)
             if not 0.0 <= float(v) <= 1.0:
                 raise OvafError(f"query config: {name} must be in 0..1, got {v}")

@@ -424,7 +424,7 @@ class QueryEngine:
             if automatic and len(regions) > 1:
                 sel.indices, regions = self._reranked(scoped[j][0], sel.indices, regions)
                 if self.config.one_part and not grasp and not names_a_thing(text):
-                    sel.indices, regions = self._one_part(sel.indices, regions)
+                    sel.indices, regions = self._one_part(scoped[j][0], sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -629,11 +629,7 @@ class QueryEngine:
         weight = np.array([r.score for r in regions], np.float64)
         named = [self._ranked(r.point_indices, 1)[0][0] for r in regions] if tables else []
         if named and float(self.config.text_rank) > 0:
-            if self._desc_emb is None:
-                e = np.asarray(self.text_encoder.encode([d for _, d, _ in entries]), np.float64)
-                self._desc_emb = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-            q = np.asarray(self.text_encoder.encode([text])[0], np.float64)
-            t = self._desc_emb[named] @ (q / max(float(np.linalg.norm(q)), 1e-12))
+            t = self._text_match(text, named)
             weight *= np.exp(float(self.config.text_rank) * (t - t.max()))
         colours = named_colours(text) if float(self.config.colour_rank) > 0 else []
         if colours:
@@ -661,17 +657,33 @@ class QueryEngine:
             selected = np.setdiff1d(selected, gone, assume_unique=True)
         return selected, [regions[i] for i in keep]
 
-    def _one_part(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
-        """(selection, regions) of an action instruction without the regions of the best region's object that
-        decode to another of its parts: one acts on one part ("start the microwave": its buttons, not its
-        handle scoring alike). Other objects, and other instances of the part, stay."""
+    def _text_match(self, text: str, named: list[int]) -> np.ndarray:
+        """(R,) cosines of the instruction's text embedding with the descriptions of vocabulary entries `named`."""
+        if self._desc_emb is None:
+            e = np.asarray(self.text_encoder.encode([d for _, d, _ in self._vocabulary()[0]]), np.float64)
+            self._desc_emb = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+        q = np.asarray(self.text_encoder.encode([text])[0], np.float64)
+        return self._desc_emb[named] @ (q / max(float(np.linalg.norm(q)), 1e-12))
+
+    def _one_part(self, text: str, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) of an action instruction, ranked, without the regions of the best region's
+        object that decode to another of its parts: one acts on one part ("start the microwave": its buttons,
+        not its handle scoring alike). Further instances of the part stay, and so do other objects' regions
+        unless their text factor exp(text_rank * (t - t of the best region)) is below QueryConfig.text_keep
+        (the keyboard outweighing the mouse for "click with the mouse")."""
         if len(regions) < 2 or not self._vocabulary()[1]:
             return selected, regions
-        names = [self._part_of(r.point_indices) for r in regions]
+        named = [self._ranked(r.point_indices, 1)[0][0] for r in regions]
+        names = [self._entry_name(self._vocabulary()[0][e][1]) for e in named]
         top = names[0]
         if not isinstance(top, tuple):
             return selected, regions
         gone = {i for i, n in enumerate(names) if isinstance(n, tuple) and n[0] == top[0] and n != top}
+        keep, rank = float(self.config.text_keep), float(self.config.text_rank)
+        if keep > 0 and rank > 0:
+            t = self._text_match(text, named)
+            factor = np.exp(rank * (t - t[0]))
+            gone |= {i for i, n in enumerate(names) if n != top and not _same_object(n, top) and factor[i] < keep}
         if not gone:
             return selected, regions
         drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
