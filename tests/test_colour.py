@@ -9,7 +9,7 @@ from ovaf_app.query.colour import COLOURS, SHADES, colour_classes, colour_share,
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 
-from test_query import _designed_cosines
+from test_query import _designed_cosines, _scored_alike
 
 NAMES = list(COLOURS)
 
@@ -67,8 +67,7 @@ def test_the_named_colour_picks_the_instance_and_drops_the_others(tabletop):
     mug alone and "the green bottle" the bottle alone; with colour_rank 0 both stay, by mass, for both."""
     store = tabletop
     pid = store.gt_part_ids()
-    rng = np.random.default_rng(7)
-    cos = np.where(np.isin(pid, [0, 4]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = _scored_alike(store, [0, 4], 7)
     desc = [p["description"] for p in store.gt_parts()]
     desc[0] = desc[4]
     for text, part in (("the white bottle", 0), ("the green bottle", 4)):
@@ -90,8 +89,7 @@ def test_another_object_in_another_colour_leaves_but_the_things_own_parts_stay(t
     and drops the mug, another object with none of the colour; with colour_rank 0 all three stay."""
     store = tabletop
     pid = store.gt_part_ids()
-    rng = np.random.default_rng(8)
-    cos = np.where(np.isin(pid, [0, 4, 5]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = _scored_alike(store, [0, 4, 5], 8)
     text = "the green bottle"
     cache = _designed_cosines(store, text, cos, parts=True)
     got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, colour_rank=k)).run([text])[0]

@@ -702,6 +702,13 @@ def _designed_cosines(store, text: str, cos: np.ndarray, descriptions: list[str]
     return FeatureCache.from_dense({"affordance": f, "visual": f}, meta, rank=16)
 
 
+def _scored_alike(store, ids: list[int], seed: int) -> np.ndarray:
+    """(N,) cosines: parts `ids` at 0.67-0.71 (one bump above the threshold), the rest at 0.0-0.3."""
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(seed)
+    return np.where(np.isin(pid, ids), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+
+
 def test_engine_drops_a_weak_door_region_beside_a_strong_handle(oracle):
     """Fridge door cosines 0.45-0.60 and its handle's 0.60-0.72 form one bump above the background: the
     threshold takes both as two regions, the door first by mass; the weak-region rule leaves the handle.
@@ -1043,8 +1050,7 @@ def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
     it alone; with one_part false, or asked as a bare noun phrase, the front stays too."""
     store = tabletop
     pid = store.gt_part_ids()
-    rng = np.random.default_rng(9)
-    cos = np.where(np.isin(pid, [0, 2]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = _scored_alike(store, [0, 2], 9)
     desc = [p["description"] for p in store.gt_parts()]
     desc[0] = desc[3]
     got = {}
@@ -1070,8 +1076,7 @@ def test_an_action_drops_another_object_whose_description_is_far_from_it(tableto
     instruction, leaves the answer with text_keep 0.01 and stays with 0."""
     store = tabletop
     pid = store.gt_part_ids()
-    rng = np.random.default_rng(10)
-    cos = np.where(np.isin(pid, [3, 4]), rng.uniform(0.67, 0.71, len(pid)), rng.uniform(0.0, 0.3, len(pid)))
+    cos = _scored_alike(store, [3, 4], 10)
     text = "pull the knob to open it"
     cache = _designed_cosines(store, text, cos, parts=True)
     got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, weak_region_share=0.0,
