@@ -678,12 +678,12 @@ class QueryEngine:
         top = names[0]
         if not isinstance(top, tuple):
             return selected, regions
-        gone = {i for i, n in enumerate(names) if isinstance(n, tuple) and n[0] == top[0] and n != top}
+        gone = {i for i, n in enumerate(names) if n != top and _same_object(n, top)}
         keep, rank = float(self.config.text_keep), float(self.config.text_rank)
         if keep > 0 and rank > 0:
             t = self._text_match(text, named)
             factor = np.exp(rank * (t - t[0]))
-            gone |= {i for i, n in enumerate(names) if n != top and not _same_object(n, top) and factor[i] < keep}
+            gone |= {i for i, n in enumerate(names) if not _same_object(n, top) and factor[i] < keep}
         if not gone:
             return selected, regions
         drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
