@@ -22,7 +22,7 @@ from ovaf_app.perception.text import TextEncoder
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
 from ovaf_app.query.grasp import FrameViews, grasp_target
-from ovaf_app.query.intent import instrument_text, is_handover, names_a_thing, names_part
+from ovaf_app.query.intent import instrument_text, is_handover, names_a_thing, names_object, names_part
 from ovaf_app.query.regions import (PART_MIN_POINTS, apart, best_part, cell_majority, find_regions, in_box,
                                     strong_regions)
 from ovaf_app.query.result import Region
@@ -1068,6 +1068,52 @@ def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
         assert {int(pid[r.point_indices[0]]) for r in got[key].regions} == {0, 2}, key
     with pytest.raises(OvafError, match="one_part"):
         QueryConfig(one_part=1)
+
+
+def test_names_object_needs_every_word_of_a_name():
+    assert names_object("the kitchen cabinets", ["cabinet", "kitchen cabinet"])
+    assert names_object("the green bottle", ["bottle"]) and names_object("the cupboard", ["cabinet", "cupboard"])
+    assert not names_object("the tap", ["sink", "basin", "washbasin", "kitchen sink"])
+    assert not names_object("the kitchen", ["kitchen sink"]) and not names_object("the sink", [])
+
+
+def test_a_bare_noun_phrase_keeps_one_object(tabletop):
+    """The cabinet's knob and the bottle's body (five times larger) score alike. "The knob" ranks the knob
+    first by its description and keeps it alone: the bottle, apart from it, leaves with one_object and stays
+    without it."""
+    store = tabletop
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(11)
+    cos = np.select([pid == 3, pid == 4], [rng.uniform(0.74, 0.76, len(pid)), rng.uniform(0.72, 0.74, len(pid))],
+                    rng.uniform(0.0, 0.3, len(pid)))
+    cache = _designed_cosines(store, "the knob", cos, parts=True)
+    got = {one: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, one_object=one)).run(["the knob"])[0]
+           for one in (True, False)}
+    assert all(r.mode == "auto" for r in got.values())
+    assert [set(np.unique(pid[r.point_indices])) for r in got[True].regions] == [{3}]
+    np.testing.assert_array_equal(got[True].selected, np.flatnonzero(pid == 3))
+    assert set(np.unique(pid[got[False].selected])) == {3, 4}
+    assert int(pid[got[False].regions[0].point_indices[0]]) == 3
+    with pytest.raises(OvafError, match="one_object"):
+        QueryConfig(one_object="yes")
+
+
+def test_a_weak_part_stays_when_the_phrase_names_its_whole_object(tabletop):
+    """The knob's region far above the threshold, its drawer front's (six times larger) just above it: the front
+    is weak. It stays for "the cabinet" (the phrase names the whole object) and leaves for "the knob", "the
+    cabinet knob" (they name the part) and for an instruction that is no bare noun phrase."""
+    store = tabletop
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(12)
+    s = np.select([pid == 3, pid == 2], [rng.uniform(0.74, 0.76, len(pid)), rng.uniform(0.66, 0.67, len(pid))],
+                  rng.uniform(0.0, 0.3, len(pid))).astype(np.float32)
+    eng = QueryEngine.from_cache(store, _designed_cosines(store, "the cabinet", s, parts=True), QueryConfig())
+    regions = eng._regions(s, np.flatnonzero(pid == 3), 0.65) + eng._regions(s, np.flatnonzero(pid == 2), 0.65)
+    selected = np.flatnonzero(np.isin(pid, [2, 3]))
+    for named, kept in (("the cabinet", {2, 3}), ("the knob", {3}), ("the cabinet knob", {3}), (None, {3})):
+        sel, left = eng._strong_regions(selected, regions, named)
+        assert set(np.unique(pid[sel])) == kept, named
+        assert {int(pid[r.point_indices[0]]) for r in left} == kept, named
 
 
 def test_an_action_drops_another_object_whose_description_is_far_from_it(tabletop):

@@ -50,6 +50,9 @@ class QueryConfig:
     """An automatic answer to an action instruction (not a bare noun phrase, not a hand-over) keeps one part of
     its best region's object: that object's regions decoding to another part leave (engine._one_part, after the
     ranking); false keeps them."""
+    one_object: bool = True
+    """An automatic answer to a bare noun phrase ("the tap") keeps the regions of its best region's object: other
+    objects' regions apart from it leave (engine._one_object, after the ranking); false keeps them."""
     weak_region_share: float = 0.5
     """A region of an automatic selection whose mean score excess over the threshold is below this share of
     the best region's leaves the answer (query/regions.py strong_regions) unless it names the same (object,
@@ -96,7 +99,7 @@ class QueryConfig:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if not float(self.region_split_voxels) >= 0:
             raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
-        for name in ("refine_parts", "cut_bleed", "one_part"):
+        for name in ("refine_parts", "cut_bleed", "one_part", "one_object"):
             if not isinstance(getattr(self, name), bool):
                 raise OvafError(f"query config: {name} must be true or false, got {getattr(self, name)!r}")
         if int(self.max_regions) < 1:

@@ -50,7 +50,7 @@ from ..scene.store import SceneStore
 from . import prepared, vocab
 from .grasp import FrameViews, grasp_target
 from .intent import (FITTING_AFFORDANCES, GRASP_AFFORDANCES, HANDOVER_REACH_M, instrument_text, is_handover,
-                     names_a_thing, names_part)
+                     names_a_thing, names_object, names_part)
 from .regions import (PART_MIN_POINTS, XBlocks, apart, best_part, box_points, cell_majority, continuing_surface,
                       find_regions, in_box, strong_regions)
 from ..scene.rooms import Room, read_rooms
@@ -72,6 +72,7 @@ BLEED_REACH_M = 0.10  # how far beyond a region a surface it bled onto is follow
 BLEED_MAX_REGIONS = 3  # regions on fittings, the largest by score mass, that the bleed cut looks at
 BLEED_PLANE_VOXELS = 1.0  # how far off a flat patch's plane a point still lies on it, in scene voxels
 BLEED_WIDTH_VOXELS = 1.0  # a flat patch's spread across its plane (std) of at least this, in voxels: a panel
+ONE_OBJECT_REACH_CELLS = 2.0  # another object's region within this many region cells of the best one touches it
 SIBLING_MAX_EXTENT = 2.0  # a further instance's box diagonal is at most this many times the best region's
 PARALLEL_MIN_BYTES = 256 << 20  # caches this large score on all threads: the work outweighs the threads' waits
 
@@ -409,12 +410,14 @@ class QueryEngine:
             automatic, grasp = sel.mode in ("auto", "fallback"), is_handover(text)
             if self.config.refine_parts and automatic and not names_a_thing(text):
                 sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions, grasp=grasp)
+            named = self.config.refine_parts and automatic and not grasp and names_a_thing(text)
+            if named:  # parted first: a small named part ("the tap") is not judged with its object's basin
+                regions = self._parted(s, regions, sel.threshold)
             if automatic and not grasp:
-                sel.indices, regions = self._strong_regions(sel.indices, regions)
+                sel.indices, regions = self._strong_regions(sel.indices, regions, text if named else None)
             # the band below the threshold that other parts and further instances are taken from: one pass
             band = functools.cache(lambda: self._band(s, sel.threshold, None if room is None else inside))
-            if self.config.refine_parts and automatic and not grasp and names_a_thing(text):
-                regions = self._parted(s, regions, sel.threshold)
+            if named:
                 if sel.mode == "auto":
                     sel.indices, regions = self._other_parts(text, s, sel.indices, regions, band)
             if sel.mode == "auto" and not grasp and regions:
@@ -425,6 +428,8 @@ class QueryEngine:
                 sel.indices, regions = self._reranked(scoped[j][0], sel.indices, regions)
                 if self.config.one_part and not grasp and not names_a_thing(text):
                     sel.indices, regions = self._one_part(scoped[j][0], sel.indices, regions)
+                if self.config.one_object and named:
+                    sel.indices, regions = self._one_object(sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -450,17 +455,24 @@ class QueryEngine:
         return find_regions(self.cloud.xyz, s, selected, threshold, radius=self.region_cell,
                             max_regions=self.max_regions, split_radius=self.region_split)
 
-    def _strong_regions(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+    def _strong_regions(self, selected: np.ndarray, regions: list, named: str | None = None
+                        ) -> tuple[np.ndarray, list]:
         """(selection, regions) without the weak regions (regions.strong_regions, QueryConfig.weak_region_share)
         that are another part than every strong one: a weak region naming the same (object, part) as a strong
-        one is another instance of the answer (a drawer handle in the next room), and stays. Without a
+        one is another instance of the answer (a drawer handle in the next room), and stays. So does, for a bare
+        noun phrase `named` that says a strong region's object by name or synonym but not its part
+        (intent.names_object: "the green bottle"), another part of that object (the body beside a strongly
+        scoring cap); "the tap" names no object of the knowledge, and its faucet's weak basin leaves. Without a
         vocabulary to name them, every region stays."""
         strong = strong_regions(regions, float(self.config.weak_region_share))
         if len(strong) == len(regions) or not self._vocabulary()[1]:
             return selected, regions
         ids = {id(r) for r in strong}
         names = {self._part_of(r.point_indices) for r in strong}
-        weak = [r for r in regions if id(r) not in ids and self._part_of(r.point_indices) not in names]
+        whole = [n for n in names if named is not None and isinstance(n, tuple)
+                 and names_object(named, [n[0]] + self.knowledge.synonyms(n[0])) and not names_part(named, n[1])]
+        weak = [r for r in regions if id(r) not in ids and (n := self._part_of(r.point_indices)) not in names
+                and not any(_same_object(n, w) for w in whole)]
         if not weak:
             return selected, regions
         gone = {id(r) for r in weak}
@@ -689,6 +701,20 @@ class QueryEngine:
         drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
         return (np.setdiff1d(selected, drop, assume_unique=True),
                 [r for i, r in enumerate(regions) if i not in gone])
+
+    def _one_object(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) of a bare noun phrase's answer less the regions of objects other than the best
+        region's that lie apart from it (`regions.apart` at twice the regions' cell): "the tap" names one thing,
+        not the kettle beside it. A piece touching the best region stays whatever it decodes to (an apple's
+        side read as the banana)."""
+        best = self._part_of(regions[0].point_indices)
+        reach = ONE_OBJECT_REACH_CELLS * self.region_cell
+        gone = [i for i, r in enumerate(regions) if i and not _same_object(self._part_of(r.point_indices), best)
+                and apart(self.cloud.xyz, regions[0].point_indices, r.point_indices, reach).all()]
+        if not gone:
+            return selected, regions
+        drop = np.concatenate([regions[i].point_indices for i in gone])
+        return np.setdiff1d(selected, drop), [r for i, r in enumerate(regions) if i not in set(gone)]
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description

@@ -56,6 +56,13 @@ def names_part(text: str, part: str) -> bool:
     return any(_stem(w) in said for w in re.findall(r"[a-z]+", str(part).lower().replace("_", " ")))
 
 
+def names_object(text: str, names: list[str]) -> bool:
+    """Whether the instruction says one of an object's `names` (its name and synonyms): every word of it, each
+    singular or plural ("the kitchen cabinets" says "kitchen cabinet"; "the tap" says no name of the sink)."""
+    return any(words and all(names_part(text, w) for w in words)
+               for words in (re.findall(r"[a-z]+", str(n).lower().replace("_", " ")) for n in names))
+
+
 _INSTRUMENT = re.compile(r"\b(something|anything)\s+to\s+([a-z]+)\s+(?:on|onto|at)\s+"
                          r"(?:the|a|an|this|that|my|your|our)\s+[a-z][a-z -]*$", re.IGNORECASE)
 
