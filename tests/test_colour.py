@@ -86,14 +86,15 @@ def test_the_named_colour_picks_the_instance_and_drops_the_others(tabletop):
 def test_another_object_in_another_colour_leaves_but_the_things_own_parts_stay(tabletop):
     """The white mug body, the green bottle body and its blue cap score alike, each decoding to its own part.
     "The green bottle" keeps the bottle's body and its cap (a part of the green thing, whatever its colour)
-    and drops the mug, another object with none of the colour; with colour_rank 0 all three stay."""
+    and drops the mug, another object with none of the colour; with colour_rank 0 (and one_object off, which
+    would drop the mug as well) all three stay."""
     store = tabletop
     pid = store.gt_part_ids()
     cos = _scored_alike(store, [0, 4, 5], 8)
     text = "the green bottle"
     cache = _designed_cosines(store, text, cos, parts=True)
-    got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, colour_rank=k)).run([text])[0]
-           for k in (0.0, 20.0)}
+    got = {k: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, colour_rank=k, one_object=False)
+                                     ).run([text])[0] for k in (0.0, 20.0)}
     assert all(r.mode == "auto" for r in got.values())
     assert set(np.unique(pid[got[0.0].selected])) == {0, 4, 5}
     assert {int(pid[r.point_indices[0]]) for r in got[0.0].regions} == {0, 4, 5}
