@@ -407,10 +407,10 @@ class QueryEngine:
                 sel.indices = inside[sel.indices]
             t1 = time.perf_counter()
             regions = self._regions(s, sel.indices, sel.threshold)
-            automatic, grasp = sel.mode in ("auto", "fallback"), is_handover(text)
-            if self.config.refine_parts and automatic and not names_a_thing(text):
+            automatic, grasp, thing = sel.mode in ("auto", "fallback"), is_handover(text), names_a_thing(text)
+            if self.config.refine_parts and automatic and not thing:
                 sel.indices, regions = self._refine_parts(s, sel.indices, sel.threshold, regions, grasp=grasp)
-            named = self.config.refine_parts and automatic and not grasp and names_a_thing(text)
+            named = self.config.refine_parts and automatic and not grasp and thing
             if named:  # parted first: a small named part ("the tap") is not judged with its object's basin
                 regions = self._parted(s, regions, sel.threshold)
             if automatic and not grasp:
@@ -426,7 +426,7 @@ class QueryEngine:
                 sel.indices, regions = self._unbled(s, sel.indices, regions, sel.threshold)
             if automatic and len(regions) > 1:
                 sel.indices, regions = self._reranked(scoped[j][0], sel.indices, regions)
-                if self.config.one_part and not grasp and not names_a_thing(text):
+                if self.config.one_part and not grasp and not thing:
                     sel.indices, regions = self._one_part(scoped[j][0], sel.indices, regions)
                 if self.config.one_object and named:
                     sel.indices, regions = self._one_object(sel.indices, regions)
@@ -471,13 +471,9 @@ class QueryEngine:
         names = {self._part_of(r.point_indices) for r in strong}
         whole = [n for n in names if named is not None and isinstance(n, tuple)
                  and names_object(named, [n[0]] + self.knowledge.synonyms(n[0])) and not names_part(named, n[1])]
-        weak = [r for r in regions if id(r) not in ids and (n := self._part_of(r.point_indices)) not in names
-                and not any(_same_object(n, w) for w in whole)]
-        if not weak:
-            return selected, regions
-        gone = {id(r) for r in weak}
-        drop = np.concatenate([r.point_indices for r in weak])
-        return np.setdiff1d(selected, drop, assume_unique=True), [r for r in regions if id(r) not in gone]
+        weak = {i for i, r in enumerate(regions) if id(r) not in ids
+                and (n := self._part_of(r.point_indices)) not in names and not any(_same_object(n, w) for w in whole)}
+        return _without(selected, regions, weak)
 
     def _parted(self, s: np.ndarray, regions: list, threshold: float) -> list:
         """A named thing's regions, each parted by decoded (object, part): "the fridge" answers its door and its
@@ -696,11 +692,7 @@ class QueryEngine:
             t = self._text_match(text, named)
             factor = np.exp(rank * (t - t[0]))
             gone |= {i for i, n in enumerate(names) if not _same_object(n, top) and factor[i] < keep}
-        if not gone:
-            return selected, regions
-        drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
-        return (np.setdiff1d(selected, drop, assume_unique=True),
-                [r for i, r in enumerate(regions) if i not in gone])
+        return _without(selected, regions, gone)
 
     def _one_object(self, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
         """(selection, regions) of a bare noun phrase's answer less the regions of objects other than the best
@@ -709,12 +701,9 @@ class QueryEngine:
         side read as the banana)."""
         best = self._part_of(regions[0].point_indices)
         reach = ONE_OBJECT_REACH_CELLS * self.region_cell
-        gone = [i for i, r in enumerate(regions) if i and not _same_object(self._part_of(r.point_indices), best)
-                and apart(self.cloud.xyz, regions[0].point_indices, r.point_indices, reach).all()]
-        if not gone:
-            return selected, regions
-        drop = np.concatenate([regions[i].point_indices for i in gone])
-        return np.setdiff1d(selected, drop), [r for i, r in enumerate(regions) if i not in set(gone)]
+        gone = {i for i, r in enumerate(regions) if i and not _same_object(self._part_of(r.point_indices), best)
+                and apart(self.cloud.xyz, regions[0].point_indices, r.point_indices, reach).all()}
+        return _without(selected, regions, gone)
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
@@ -889,6 +878,15 @@ class QueryEngine:
         aff, desc, sf3d = self._vocabulary()[0][best[0][0]]
         known = self._described.get(desc)
         return aff, sf3d, vocab.part_name(*known) if known else ""
+
+
+def _without(selected: np.ndarray, regions: list, gone: set[int]) -> tuple[np.ndarray, list]:
+    """(selection, regions) less the regions at indices `gone` and their points (regions hold disjoint points
+    of the selection)."""
+    if not gone:
+        return selected, regions
+    drop = np.concatenate([regions[i].point_indices for i in sorted(gone)])
+    return np.setdiff1d(selected, drop, assume_unique=True), [r for i, r in enumerate(regions) if i not in gone]
 
 
 def _same_object(a: tuple[str, str] | str, b: tuple[str, str] | str) -> bool:
