@@ -469,8 +469,9 @@ class QueryEngine:
             return selected, regions
         ids = {id(r) for r in strong}
         names = {self._part_of(r.point_indices) for r in strong}
-        whole = [n for n in names if named is not None and isinstance(n, tuple)
-                 and names_object(named, [n[0]] + self.knowledge.synonyms(n[0])) and not names_part(named, n[1])]
+        whole = [] if named is None else [
+            n for n in names if isinstance(n, tuple)
+            and names_object(named, [n[0]] + self.knowledge.synonyms(n[0])) and not names_part(named, n[1])]
         weak = {i for i, r in enumerate(regions) if id(r) not in ids
                 and (n := self._part_of(r.point_indices)) not in names and not any(_same_object(n, w) for w in whole)}
         return _without(selected, regions, weak)
