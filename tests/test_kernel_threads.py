@@ -133,3 +133,11 @@ def test_segment_components():
     res = across_threads(run)
     assert len(np.unique(res[0][0].numpy())) > 1
     assert_bit_identical(res)
+
+
+def test_packed_linear():
+    kern = native.kernels()
+    g = torch.Generator().manual_seed(11)
+    w, b, x = torch.randn(1536, 384, generator=g), torch.randn(1536, generator=g), torch.randn(9, 384, generator=g)
+    panels = kern.pack_linear_weight(w)
+    assert_bit_identical(across_threads(lambda: [kern.packed_linear(x, panels, b, 1536)]))

@@ -169,3 +169,59 @@ def test_quant_matvec_kernel_is_the_exact_integer_product(k, m):
         kern.quant_matvec_out(coef, scale[1:], q, out)              # scales of another length
     with pytest.raises(RuntimeError):
         kern.quant_matvec_out(coef, scale, q, out[:, :0])           # a wrong output shape
+
+
+@pytest.mark.parametrize("n,k", [(384, 384), (1536, 384), (384, 1536), (37, 19), (16, 1), (5, 64)])
+@pytest.mark.parametrize("m", [1, 5, 6, 9, 13])  # row blocks of 6 and every remainder
+def test_packed_linear_kernel_equals_linear(n, k, m):
+    kern = native.kernels()
+    if kern is None:
+        pytest.skip("compiled kernels unavailable")
+    g = torch.Generator().manual_seed(n + 7 * k + m)
+    w, b, x = torch.randn(n, k, generator=g) / k ** 0.5, torch.randn(n, generator=g), torch.randn(m, k, generator=g)
+    panels = kern.pack_linear_weight(w)
+    width = kern.linear_panel_width()
+    assert panels.shape == (-(-n // width), k, width)
+    if n % width:
+        assert (panels[-1, :, n % width:] == 0).all()             # the last panel's missing columns are zero
+    ref = torch.nn.functional.linear(x.double(), w.double(), b.double()).float()
+    tol = 2e-6 * k ** 0.5                                         # float32 rounding of a k-term sum of O(1) terms
+    torch.testing.assert_close(kern.packed_linear(x, panels, b, n), ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(kern.packed_linear(x, panels, torch.empty(0), n), ref - b, rtol=tol, atol=tol)
+    # A row's result does not depend on the rows beside it (block of 6 or remainder, first or last).
+    alone = torch.stack([kern.packed_linear(x[i:i + 1], panels, b, n)[0] for i in range(m)])
+    assert torch.equal(alone, kern.packed_linear(x, panels, b, n))
+    assert torch.equal(kern.packed_linear(x[:, None].expand(m, 2, k)[:, 1], panels, b, n), alone)  # strided x
+    with pytest.raises(RuntimeError):
+        kern.packed_linear(torch.randn(m, k + 1), panels, b, n)   # wrong input width
+    with pytest.raises(RuntimeError):
+        kern.packed_linear(x, panels, torch.randn(n + 1), n)      # wrong bias length
+    with pytest.raises(RuntimeError):
+        kern.packed_linear(x, panels, b, n + width)               # panels of another weight
+    with pytest.raises(RuntimeError):
+        kern.packed_linear(x.double(), panels, b, n)              # float64 is refused, not misread
+
+
+def test_packed_linear_module_uses_the_kernel_and_falls_back():
+    from ovaf_app.perception import linear
+
+    kern = native.kernels()
+    if kern is None:
+        pytest.skip("compiled kernels unavailable")
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(24, 40), torch.nn.GELU(), torch.nn.Sequential(torch.nn.Linear(40, 7)))
+    x = torch.randn(3, 5, 24)
+    with torch.inference_mode():
+        ref = net(x)
+        assert linear.pack_linears(net) == 2 and isinstance(net[2][0], linear.PackedLinear)
+        got = net(x)
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+        lin = net[0]
+        assert torch.equal(lin(x), kern.packed_linear(x.reshape(15, 24), lin._panels, lin.bias, 40).view(3, 5, 40))
+        with torch.no_grad():
+            lin.weight.mul_(2.0)                                 # edited in place: repacked, not stale
+        torch.testing.assert_close(lin(x), torch.nn.functional.linear(x, lin.weight, lin.bias), rtol=1e-5, atol=1e-5)
+    assert set(dict(net.named_parameters())) == {"0.weight", "0.bias", "2.0.weight", "2.0.bias"}  # same state dict
+    y = net(x.requires_grad_(True))                              # gradients wanted: the torch path, which has them
+    y.sum().backward()
+    assert x.grad is not None and net[0].weight.grad is not None

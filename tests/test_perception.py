@@ -175,6 +175,28 @@ def test_text_encoder_direct_path_equals_sentence_transformers(text):
     np.testing.assert_allclose(got / np.linalg.norm(got, axis=1, keepdims=True), ref, atol=1e-5)
 
 
+def test_text_model_linear_layers_run_the_small_row_kernel(text, monkeypatch):
+    """Every linear layer of the loaded model is packed, and the kernel's embeddings are BLAS's within float32
+    rounding (MAX_ROWS = 0 sends every layer to torch's linear, the reference)."""
+    import torch
+
+    from ovaf_app import native
+    from ovaf_app.perception import linear
+
+    if native.kernels() is None:
+        pytest.skip("compiled kernels unavailable")
+    body = text._direct[1]
+    packed = [m for m in body.modules() if isinstance(m, linear.PackedLinear)]
+    assert len(packed) >= 36 and not any(type(m) is torch.nn.Linear for m in body.modules())
+    texts = ["open the fridge", "lift the black kettle by its handle to pour hot water"]
+    got = text._encode_new(texts)
+    assert all(m._panels is not None for m in packed)     # the kernel ran in every layer
+    monkeypatch.setattr(linear, "MAX_ROWS", 0)
+    ref = text._encode_new(texts)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=2e-5 * float(np.abs(ref).max()))
+    assert not np.array_equal(got, ref)                   # really two paths (they round differently)
+
+
 def test_text_embeddings_do_not_depend_on_the_texts_beside_them(text):
     """Each text is encoded alone: bit-identical whatever else is in the call (a padded batch is not)."""
     short, long = "open the fridge", "a much longer instruction that pads every shorter text in a batch"

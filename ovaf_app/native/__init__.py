@@ -1,10 +1,10 @@
 """Compiled CPU kernels shared by the stages (csrc/: the field's hash grid, attention mixing and InfoNCE; the scene's
-segment graph; the query's scoring pass): build once, load, or fall back.
+segment graph; the query's scoring pass; the text model's small-row linear layers): build once, load, or fall back.
 
 `kernels()` returns the loaded extension module, or None when it cannot be used (no C++ compiler, a failed build,
 or OVAF_NATIVE=0); callers then use the reference paths (field/hashgrid.py, attention.py, losses.py,
-scene/segments.py, query/engine.py and threshold.py), which compute the same values and stay what the tests compare
-the kernels against.
+scene/segments.py, query/engine.py and threshold.py, perception/linear.py), which compute the same values and stay
+what the tests compare the kernels against.
 
 Instruction sets. `$OVAF_NATIVE_ISA` picks the build (default `native`, -march=native; the portable build is the
 fallback when the compiler rejects it):
@@ -37,7 +37,7 @@ from pathlib import Path
 from types import ModuleType
 
 SOURCES = [Path(__file__).with_name("csrc") / f for f in (
-    "hashgrid.cpp", "attention.cpp", "losses.cpp", "scores.cpp", "segments.cpp")]
+    "hashgrid.cpp", "attention.cpp", "losses.cpp", "scores.cpp", "segments.cpp", "linear.cpp")]
 NAME = "ovaf_kernels"
 CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off"]
 # ISA name -> extra compiler flags (see the module docstring).

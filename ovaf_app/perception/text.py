@@ -10,7 +10,8 @@ the whole file per typed query made each new query cost O(cache size).
 Every text is encoded alone, through the tokenizer and transformer directly, mean-pooled as the model's own
 pooling layer does (without sentence-transformers' batching machinery). Alone, not in a padded batch: a text's
 embedding then never depends on which texts it was first encoded with (padded batches differ in the last bits),
-so labels, caches and fields are reproducible whatever the order of earlier calls.
+so labels, caches and fields are reproducible whatever the order of earlier calls. The model's linear layers run
+through the compiled small-row kernel (`linear.py`), whose rows do not depend on the rows beside them either.
 
 The model itself is loaded only when a text is missing from both caches: once the on-disk cache of a model
 exists (it names the model folder's files by size and time, so a replaced model gets a new one), `load` costs
@@ -32,7 +33,9 @@ from ..io_utils import atomic_path
 
 BUNDLED_NAME = "all-MiniLM-L6-v2"
 FLUSH_EVERY = 32     # new embeddings pending before the on-disk cache is rewritten
-EMBEDDING_VERSION = 2  # part of the disk-cache key: bump when how a text becomes a vector changes (2: one at a time)
+# part of the disk-cache key: bump when how a text becomes a vector changes (2: one at a time; 3: linear layers
+# through the small-row kernel)
+EMBEDDING_VERSION = 3
 _ENCODERS: dict[str, "TextEncoder"] = {}
 _LOCK = threading.Lock()
 
@@ -211,6 +214,9 @@ def _load_model(name: str, source: str):
                         "sentence-transformers folder as text_encoder in the config, or allow downloads "
                         "(HF_HUB_OFFLINE=0) for a hub name") from None
     model.eval()
+    from .linear import pack_linears  # torch is imported only when a model is loaded
+
+    pack_linears(model)
     return model
 
 

@@ -416,6 +416,11 @@ bool quant_matvec_vectorised(int64_t k);
 std::string vector_isa();
 std::vector<at::Tensor> score_histogram(at::Tensor scores, int64_t bins);
 
+// linear.cpp
+int64_t linear_panel_width();
+at::Tensor pack_linear_weight(at::Tensor weight);
+at::Tensor packed_linear(at::Tensor x, at::Tensor packed, at::Tensor bias, int64_t n);
+
 // segments.cpp
 at::Tensor segment_components(at::Tensor xyz, at::Tensor normals, at::Tensor known, at::Tensor colors, int64_t k,
                               double radius, double min_cos, double color_tol);
@@ -435,6 +440,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("quant_matvec_vectorised", &quant_matvec_vectorised, "whether quant_matvec has a vector path for rows of k");
   m.def("vector_isa", &vector_isa, "the vector path this build compiled: avx512, avx2 or portable");
   m.def("score_histogram", &score_histogram, "histogram of the finite scores over their range (CPU)");
+  m.def("linear_panel_width", &linear_panel_width, "output columns per panel of pack_linear_weight");
+  m.def("pack_linear_weight", &pack_linear_weight, "an (n, k) linear weight as packed_linear's panels (CPU)");
+  m.def("packed_linear", &packed_linear, "x W^T + b for a few rows x, W as packed panels (CPU)");
   m.def("grid_components", &grid_components, "components of the 26-connected occupied cells of packed keys (CPU)");
   m.def("segment_components", &segment_components, "components of the kNN segmentation graph (CPU)");
 }
