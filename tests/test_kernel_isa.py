@@ -63,3 +63,21 @@ def test_isa_build_passes_the_kernel_tests(isa):
     tail = (proc.stdout + proc.stderr)[-3000:]
     assert proc.returncode == 0, tail
     assert " passed" in proc.stdout and " failed" not in proc.stdout, tail
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_avx512_build_gives_the_avx2_builds_text_products_bit_for_bit():
+    """The small-row linear kernel runs the same 256-bit code in x86-64-v4 builds as in x86-64-v3 ones, so text
+    embeddings do not depend on which of the two machines made them (only meaningful on an AVX-512 CPU)."""
+    import torch
+
+    kern = native.kernels()
+    if kern is None or kern.vector_isa() != "avx512" or "x86-64-v3" not in native.runnable_isas():
+        pytest.skip("needs an AVX-512 native build and an AVX2 one to compare")
+    v3 = native.load_isa("x86-64-v3")
+    g = torch.Generator().manual_seed(3)
+    w, b, x = torch.randn(1536, 384, generator=g), torch.randn(1536, generator=g), torch.randn(11, 384, generator=g)
+    assert torch.equal(kern.pack_linear_weight(w), v3.pack_linear_weight(w))
+    assert torch.equal(kern.packed_linear(x, kern.pack_linear_weight(w), b, 1536),
+                       v3.packed_linear(x, v3.pack_linear_weight(w), b, 1536))
