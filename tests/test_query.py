@@ -1047,7 +1047,8 @@ def test_a_hand_over_request_on_a_blade_answers_at_the_same_objects_handle(oracl
 def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
     """The mug body decodes as the cabinet's knob (its description) and the drawer front as the cabinet's front:
     two regions of one object, scored alike. "Pull the knob to open it" ranks the knob first and acts on
-    it alone; with one_part false, or asked as a bare noun phrase, the front stays too."""
+    it alone; with one_part false the front stays too. A bare noun phrase is not an action: one_part leaves it
+    alone, and "the cabinet knob" keeps the front beside the knob once named_part is off too."""
     store = tabletop
     pid = store.gt_part_ids()
     cos = _scored_alike(store, [0, 2], 9)
@@ -1057,7 +1058,7 @@ def test_an_action_keeps_one_part_of_its_best_regions_object(tabletop):
     for text in ("pull the knob to open it", "the cabinet knob"):
         cache = _designed_cosines(store, text, cos, desc, parts=True)
         for one in (True, False):
-            cfg = QueryConfig(segment_alpha=0, weak_region_share=0.0, one_part=one)
+            cfg = QueryConfig(segment_alpha=0, weak_region_share=0.0, one_part=one, named_part=False)
             got[text, one] = QueryEngine.from_cache(store, cache, cfg).run([text])[0]
     assert all(r.mode == "auto" for r in got.values())
     acted = got["pull the knob to open it", True]
@@ -1114,6 +1115,27 @@ def test_a_weak_part_stays_when_the_phrase_names_its_whole_object(tabletop):
         sel, left = eng._strong_regions(selected, regions, named)
         assert set(np.unique(pid[sel])) == kept, named
         assert {int(pid[r.point_indices[0]]) for r in left} == kept, named
+
+
+def test_a_bare_noun_phrase_that_names_a_part_keeps_that_part(tabletop):
+    """The mug's handle and its body (ten times larger) score alike. "The handle" names the part, not the mug:
+    its answer keeps the handle alone with named_part and both parts without it; "the mug" names the whole
+    object and keeps both either way."""
+    store = tabletop
+    pid = store.gt_part_ids()
+    rng = np.random.default_rng(13)
+    cos = np.select([pid == 1, pid == 0], [rng.uniform(0.74, 0.76, len(pid)), rng.uniform(0.72, 0.74, len(pid))],
+                    rng.uniform(0.0, 0.3, len(pid)))
+    for text, kept in (("the handle", {1}), ("the mug", {0, 1})):
+        cache = _designed_cosines(store, text, cos, parts=True)
+        got = {on: QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, named_part=on)).run([text])[0]
+               for on in (True, False)}
+        assert all(r.mode == "auto" for r in got.values()), text
+        assert set(np.unique(pid[got[False].selected])) == {0, 1}, text
+        assert set(np.unique(pid[got[True].selected])) == kept, text
+        assert {int(pid[r.point_indices[0]]) for r in got[True].regions} == kept, text
+    with pytest.raises(OvafError, match="named_part"):
+        QueryConfig(named_part=1)
 
 
 def test_an_action_drops_another_object_whose_description_is_far_from_it(tabletop):

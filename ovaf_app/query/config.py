@@ -53,6 +53,11 @@ class QueryConfig:
     one_object: bool = True
     """An automatic answer to a bare noun phrase ("the tap") keeps the regions of its best region's object: other
     objects' regions apart from it leave (engine._one_object, after the ranking); false keeps them."""
+    named_part: bool = True
+    """A bare noun phrase that does not name its best region's whole object (by name or synonym, without naming
+    a part: intent.names_object, names_part) keeps that object's one part: "the tap" answers the faucet handle,
+    not the sink's basin beside it; "the kettle" keeps the kettle's parts (engine._named_part, after
+    one_object); false keeps them."""
     weak_region_share: float = 0.5
     """A region of an automatic selection whose mean score excess over the threshold is below this share of
     the best region's leaves the answer (query/regions.py strong_regions) unless it names the same (object,
@@ -99,7 +104,7 @@ class QueryConfig:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if not float(self.region_split_voxels) >= 0:
             raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
-        for name in ("refine_parts", "cut_bleed", "one_part", "one_object"):
+        for name in ("refine_parts", "cut_bleed", "one_part", "one_object", "named_part"):
             if not isinstance(getattr(self, name), bool):
                 raise OvafError(f"query config: {name} must be true or false, got {getattr(self, name)!r}")
         if int(self.max_regions) < 1:

@@ -430,6 +430,8 @@ class QueryEngine:
                     sel.indices, regions = self._one_part(scoped[j][0], sel.indices, regions)
                 if self.config.one_object and named:
                     sel.indices, regions = self._one_object(sel.indices, regions)
+                if self.config.named_part and named:
+                    sel.indices, regions = self._named_part(text, sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -704,6 +706,20 @@ class QueryEngine:
         reach = ONE_OBJECT_REACH_CELLS * self.region_cell
         gone = {i for i, r in enumerate(regions) if i and not _same_object(self._part_of(r.point_indices), best)
                 and apart(self.cloud.xyz, regions[0].point_indices, r.point_indices, reach).all()}
+        return _without(selected, regions, gone)
+
+    def _named_part(self, text: str, selected: np.ndarray, regions: list) -> tuple[np.ndarray, list]:
+        """(selection, regions) of a bare noun phrase's ranked answer without the regions of the best region's
+        object that decode to another part, unless the phrase names that whole object (QueryConfig.named_part).
+        Further instances of the part stay."""
+        if len(regions) < 2:
+            return selected, regions
+        top = self._part_of(regions[0].point_indices)
+        if not isinstance(top, tuple) or (names_object(text, [top[0]] + self.knowledge.synonyms(top[0]))
+                                          and not names_part(text, top[1])):
+            return selected, regions
+        gone = {i for i, r in enumerate(regions) if i and (n := self._part_of(r.point_indices)) != top
+                and _same_object(n, top)}
         return _without(selected, regions, gone)
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
