@@ -603,7 +603,7 @@ def test_ingest_signal_while_staged_leaves_nothing(world, tmp_path, sig, existin
                             env=env_with(OVAF_HOLD_STAGED_S="30"))
     wait_for(lambda: staged_in(tmp_path), proc)
     rc, err = signalled(proc, sig)
-    assert rc == 128 + sig
+    assert rc == 128 + sig, err[-3000:]
     one_line(err, signal.Signals(sig).name)
     after = snapshot(world.capture, tmp_path)
     assert after == before, diff(before, after)
@@ -622,7 +622,7 @@ def test_train_sigterm_mid_training_keeps_only_a_resumable_checkpoint(world, tmp
     ckpt = out.with_name(out.name + ".ckpt")
     wait_for(ckpt.is_file, proc)
     rc, err = signalled(proc, signal.SIGTERM)
-    assert rc == 128 + signal.SIGTERM
+    assert rc == 128 + signal.SIGTERM, err[-3000:]
     one_line(err, "SIGTERM")
     after = snapshot(world.root, tmp_path)
     assert set(after) - set(before) == {str(ckpt)}, diff(before, after)  # no field, no cache, nothing staged
@@ -639,7 +639,7 @@ def test_train_sigint_while_the_field_is_staged(world, tmp_path):
                             env=env_with(OVAF_HOLD_STAGED_S="30"))
     wait_for(lambda: staged_in(tmp_path), proc)
     rc, err = signalled(proc, signal.SIGINT)
-    assert rc == 128 + signal.SIGINT
+    assert rc == 128 + signal.SIGINT, err[-3000:]
     one_line(err, "SIGINT")
     after = snapshot(world.root, tmp_path)
     assert after == before, diff(before, after)
@@ -656,7 +656,7 @@ def test_query_signal_while_outputs_are_staged(world, tmp_path, sig):
                             env=env_with(OVAF_HOLD_STAGED_S="30"))
     wait_for(lambda: staged_in(tmp_path), proc)
     rc, err = signalled(proc, sig)
-    assert rc == 128 + sig
+    assert rc == 128 + sig, err[-3000:]
     one_line(err, signal.Signals(sig).name)
     after = snapshot(world.root, tmp_path)
     assert after == before, diff(before, after)
