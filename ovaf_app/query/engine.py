@@ -471,9 +471,7 @@ class QueryEngine:
             return selected, regions
         ids = {id(r) for r in strong}
         names = {self._part_of(r.point_indices) for r in strong}
-        whole = [] if named is None else [
-            n for n in names if isinstance(n, tuple)
-            and names_object(named, [n[0]] + self.knowledge.synonyms(n[0])) and not names_part(named, n[1])]
+        whole = [] if named is None else [n for n in names if self._names_whole(named, n)]
         weak = {i for i, r in enumerate(regions) if id(r) not in ids
                 and (n := self._part_of(r.point_indices)) not in names and not any(_same_object(n, w) for w in whole)}
         return _without(selected, regions, weak)
@@ -689,7 +687,7 @@ class QueryEngine:
         top = names[0]
         if not isinstance(top, tuple):
             return selected, regions
-        gone = {i for i, n in enumerate(names) if n != top and _same_object(n, top)}
+        gone = _other_parts(names, top)
         keep, rank = float(self.config.text_keep), float(self.config.text_rank)
         if keep > 0 and rank > 0:
             t = self._text_match(text, named)
@@ -714,13 +712,16 @@ class QueryEngine:
         Further instances of the part stay."""
         if len(regions) < 2:
             return selected, regions
-        top = self._part_of(regions[0].point_indices)
-        if not isinstance(top, tuple) or (names_object(text, [top[0]] + self.knowledge.synonyms(top[0]))
-                                          and not names_part(text, top[1])):
+        names = [self._part_of(r.point_indices) for r in regions]
+        if not isinstance(names[0], tuple) or self._names_whole(text, names[0]):
             return selected, regions
-        gone = {i for i, r in enumerate(regions) if i and (n := self._part_of(r.point_indices)) != top
-                and _same_object(n, top)}
-        return _without(selected, regions, gone)
+        return _without(selected, regions, _other_parts(names, names[0]))
+
+    def _names_whole(self, text: str, name: tuple[str, str] | str) -> bool:
+        """Whether `text` says the object of vocabulary name (object, part) by name or synonym without naming
+        the part (intent.names_object, names_part): "the green bottle" for the bottle's cap, not "the cap"."""
+        return isinstance(name, tuple) and names_object(text, [name[0]] + self.knowledge.synonyms(name[0])) \
+            and not names_part(text, name[1])
 
     def _part_of(self, idx: np.ndarray) -> tuple[str, str] | str:
         """(object, part) the entry best matching the mean feature at idx was written for; its description
@@ -911,6 +912,11 @@ def _same_object(a: tuple[str, str] | str, b: tuple[str, str] | str) -> bool:
     if isinstance(a, tuple) and isinstance(b, tuple):
         return a[0] == b[0]
     return a == b
+
+
+def _other_parts(names: list, top: tuple[str, str] | str) -> set[int]:
+    """Indices of `names` (each region's vocabulary name) that are another part of `top`'s object."""
+    return {i for i, n in enumerate(names) if n != top and _same_object(n, top)}
 
 
 def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache, dict[str, torch.Tensor]]:
