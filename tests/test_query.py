@@ -812,6 +812,33 @@ def test_engine_adds_further_instances_of_the_answers_part_below_its_threshold(o
         QueryConfig(sibling_share=-0.1)
 
 
+def test_points_beyond_the_listed_regions_stay_only_where_they_decode_to_a_listed_part(oracle):
+    """The tap, knife and mug handles score alike (one bump above the threshold), the mug handle's features
+    along the tap handle's description (another instance of that part). With one region listed (the tap
+    handle, the largest by score mass), the other two are selected but unlisted: the instance of the listed
+    part stays, the knife handle (another part) leaves; `unlisted = false` keeps both, as listing every
+    region does."""
+    store, _, _ = oracle
+    pid = store.gt_part_ids()
+    text = "pull the handle"
+    desc = [p["description"] for p in store.gt_parts()]
+    desc[4] = desc[2]
+    cache = _designed_cosines(store, text, _scored_alike(store, [2, 3, 4], seed=5), desc)
+    runs = {(on, m): QueryEngine.from_cache(store, cache, QueryConfig(segment_alpha=0, max_regions=m,
+                                                                      unlisted=on)).run([text])[0]
+            for on in (True, False) for m in (1, 10)}
+    for (on, m), got in runs.items():
+        assert got.mode == "auto" and len(got.regions) == (1 if m == 1 else 3), (on, m)
+    handles = np.flatnonzero(np.isin(pid, [2, 3, 4]))
+    for got in (runs[(True, 10)], runs[(False, 10)], runs[(False, 1)]):
+        np.testing.assert_array_equal(got.selected, handles)
+    one = runs[(True, 1)]
+    assert set(np.unique(pid[one.regions[0].point_indices])) == {2}
+    np.testing.assert_array_equal(one.selected, np.flatnonzero(np.isin(pid, [2, 4])))
+    with pytest.raises(OvafError, match="unlisted"):
+        QueryConfig(unlisted=0)
+
+
 def test_a_named_thing_gets_its_other_parts_near_it_and_a_named_part_does_not(oracle):
     """Fridge door cosines 0.67-0.71 are the bump; its handle, 5 cm in front, and the mug handle, 1.4 m away,
     score 0.55-0.58, below the threshold but above the lower one. "the refrigerator" gets the handle as a

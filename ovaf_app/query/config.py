@@ -58,6 +58,11 @@ class QueryConfig:
     a part: intent.names_object, names_part) keeps that object's one part: "the tap" answers the faucet handle,
     not the sink's basin beside it; "the kettle" keeps the kettle's parts (engine._named_part, after
     one_object); false keeps them."""
+    unlisted: bool = True
+    """An automatic answer's points outside its listed regions (only max_regions are listed, and only those are
+    parted and judged) stay where they decode, among every vocabulary entry, to a part a listed region is: the
+    further instances of a floor's many handles stay, the door panels around them leave (engine._unlisted,
+    last); false keeps every such point."""
     weak_region_share: float = 0.5
     """A region of an automatic selection whose mean score excess over the threshold is below this share of
     the best region's leaves the answer (query/regions.py strong_regions) unless it names the same (object,
@@ -104,7 +109,7 @@ class QueryConfig:
             raise OvafError(f"query config: region_cell_voxels must be > 0, got {self.region_cell_voxels}")
         if not float(self.region_split_voxels) >= 0:
             raise OvafError(f"query config: region_split_voxels must be >= 0, got {self.region_split_voxels}")
-        for name in ("refine_parts", "cut_bleed", "one_part", "one_object", "named_part"):
+        for name in ("refine_parts", "cut_bleed", "one_part", "one_object", "named_part", "unlisted"):
             if not isinstance(getattr(self, name), bool):
                 raise OvafError(f"query config: {name} must be true or false, got {getattr(self, name)!r}")
         if int(self.max_regions) < 1:

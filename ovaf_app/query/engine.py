@@ -22,9 +22,10 @@ keeps its own feature. Queries cost nothing extra.
 
 Parts (per query): each region of an automatic selection is cut to its best part (regions.best_part), the
 part being the vocabulary entry a point's feature decodes to (QueryConfig.refine_parts); then regions whose
-mean score excess is well below the best region's leave the answer (regions.strong_regions). Last, other
+mean score excess is well below the best region's leave the answer (regions.strong_regions). Then other
 instances of the best region's part scoring a little below the threshold join as further regions
-(QueryConfig.sibling_share).
+(QueryConfig.sibling_share). Last, the selection's points outside every listed region stay only where they
+decode to a part a listed region is (QueryConfig.unlisted).
 """
 from __future__ import annotations
 
@@ -432,6 +433,8 @@ class QueryEngine:
                     sel.indices, regions = self._one_object(sel.indices, regions)
                 if self.config.named_part and named:
                     sel.indices, regions = self._named_part(text, sel.indices, regions)
+            if automatic and regions and self.config.unlisted:
+                sel.indices = self._unlisted(sel.indices, regions)
             t2 = time.perf_counter()
             if targets:
                 for r in regions:
@@ -761,6 +764,23 @@ class QueryEngine:
         if grasp and regions:
             selected, regions[0] = self._handover_part(s, selected, threshold, regions[0], preferred)
         return selected, regions
+
+    def _unlisted(self, selected: np.ndarray, regions: list) -> np.ndarray:
+        """The selection less its points outside every listed region that decode (among every vocabulary entry)
+        to a part no listed region is. Only `max_regions` regions are listed, and the rules above part and
+        judge those alone: a selection's further points are further instances of the answer (the fifteenth
+        drawer handle of a floor) or the unjudged surfaces such instances sit on (door panels around further
+        handles); the first stay, the second leave. Without a vocabulary the selection stays."""
+        if not self._vocabulary()[1]:
+            return selected
+        listed = np.concatenate([r.point_indices for r in regions])
+        rest = np.setdiff1d(selected, listed, assume_unique=True)
+        if rest.size == 0:
+            return selected
+        names = {self._part_of(r.point_indices) for r in regions}
+        answer = [i for i, (_, d, _) in enumerate(self._vocabulary()[0]) if self._entry_name(d) in names]
+        kept = rest[np.isin(self._decoded(rest, every_entry=True), answer)]
+        return np.union1d(listed, kept) if kept.size < rest.size else selected
 
     def _handover_part(self, s: np.ndarray, selected: np.ndarray, threshold: float, region: Region,
                        grasping: np.ndarray) -> tuple[np.ndarray, Region]:
