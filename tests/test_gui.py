@@ -186,8 +186,13 @@ def test_gui_query_highlights_where_the_selection_projects(oracle_scene, trained
 def test_gui_draws_a_big_cloud_at_a_level_of_detail_and_its_highlight_whole(oracle_scene, trained_field, tmp_path):
     """Above --display-points the window draws a subset of the cloud, yet every selected point highlighted where
     it projects, and Ctrl-click picks among all the scene's points."""
+    from ovaf_app.query.engine import QueryEngine
+
     n = len(oracle_scene.cloud())
-    limit = max(1000, n // 5)
+    # The overlay adds every selected point the subset lacks, up to the limit: a limit of at least the selection
+    # thins none of them.
+    limit = max(1000, n // 5, len(QueryEngine(oracle_scene, trained_field).run([FRIDGE])[0].selected))
+    assert limit < n // 2
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
                         "--targets", "none", "--no-inset", "--display-points", str(limit))
     assert rep["points"] == n and 0.9 * limit <= rep["displayed_points"] <= limit < n

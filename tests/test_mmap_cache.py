@@ -12,6 +12,7 @@ import torch
 from ovaf_app.errors import InputError
 from ovaf_app.field.features import FeatureCache, features_path_for, map_safetensors, quantise_rows
 from ovaf_app.field.io import save_header_only_field
+from ovaf_app.field.observed import OBSERVED_PREFIX
 from ovaf_app.query import prepared
 from ovaf_app.query.config import QueryConfig
 from ovaf_app.query.engine import QueryEngine
@@ -26,6 +27,9 @@ def scene_field(tmp_path_factory, one_torch_thread):
 
     tmp = tmp_path_factory.mktemp("mmap")
     store, cache = _build(30_000, tmp, TextEncoder.load(None))  # structured cache with observation heads
+    x = store.cloud().xyz[:, 0]
+    for h in [h for h in cache.heads if h.startswith(OBSERVED_PREFIX)]:  # a slab no label reached
+        cache.heads[h].coef[x < np.quantile(x, 0.2)] = 0
     field = tmp / "bench.ovaf"
     save_header_only_field(field, cache.meta)
     cache.save(features_path_for(field))
@@ -69,6 +73,13 @@ def test_mapped_engine_answers_as_loaded(scene_field, int8, monkeypatch):
         assert torch.equal(hf.coef, want) and torch.equal(hf.basis, ram.cache.heads[h].basis)
         assert (hf.scale is None) if scale is None else torch.equal(hf.scale, scale)
     assert mapped._column_weights.keys() == ram._column_weights.keys()
+    stored = FeatureCache.load(features_path_for(field))
+    for h in ram._column_weights:
+        kf = stored.heads[h].basis.shape[1]  # the field's columns come first
+        rows = ram.cache.heads[h].coef.float()  # unobserved rows (zero observation block) were filled, and kept
+        empty = rows[:, kf:].norm(dim=1) < 0.5
+        assert 0 < int(empty.sum()) < len(rows) and torch.allclose(rows[empty, :kf].norm(dim=1), torch.tensor(2.0),
+                                                                   atol=1e-2), h
     same = _answers_close if int8 else _answers_equal
     answers = mapped.run(TEXTS)
     for a, b in zip(ram.run(TEXTS), answers):

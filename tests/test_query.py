@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from conftest import rrd_contents
@@ -391,8 +392,9 @@ def test_engine_weights_and_single_head(oracle):
 
 
 def test_engine_averages_the_field_with_its_stored_observations(oracle):
-    """Per head: (1 - w) * the field's cosine + w * the observations' cosine, from one concatenated mat-vec."""
-    from ovaf_app.field.features import FeatureCache
+    """Per head: (1 - w) * the field's cosine + w * the observations' cosine, from one concatenated mat-vec; the
+    field's cosine alone where nothing was observed."""
+    from ovaf_app.field.features import FeatureCache, HeadFeatures
     from ovaf_app.field.observed import observed_name
 
     store, cache, _ = oracle
@@ -408,6 +410,23 @@ def test_engine_averages_the_field_with_its_stored_observations(oracle):
             for h in ("visual", "affordance"):
                 want = (1 - w) * field_only[h][:, :len(batch)] + w * observed_only[h][:, :len(batch)]
                 np.testing.assert_allclose(heads[h], want, atol=2e-3)
+    # Points no label reached (zero observation rows; no segment prior to fill them in) score the field alone
+    # below w = 1, and 0 at w = 1 (the observations alone).
+    x = store.cloud().xyz[:, 0]
+    empty = torch.as_tensor(x < np.median(x))
+    holes = {observed_name(h): HeadFeatures(hf.basis, torch.where(empty[:, None], 0, hf.coef))
+             for h, hf in obs.heads.items()}
+    plain = QueryConfig(segment_alpha=0.0)
+    _, field_only, _ = QueryEngine.from_cache(store, cache, plain).scores(texts)
+    _, observed_only, _ = QueryEngine.from_cache(store, obs, plain).scores(texts)
+    for w in (0.3, 0.5, 1.0):
+        eng = QueryEngine.from_cache(store, FeatureCache({**cache.heads, **holes}, dict(cache.meta)),
+                                     QueryConfig(observed_weight=w, segment_alpha=0.0))
+        _, heads, _ = eng.scores(texts)
+        for h in ("visual", "affordance"):
+            want = (1 - w) * field_only[h] + w * observed_only[h]
+            want[empty.numpy()] = field_only[h][empty.numpy()] if w < 1 else 0.0
+            np.testing.assert_allclose(heads[h], want, atol=2e-3)
     res = QueryEngine.from_cache(store, both).run(texts[:1])[0]   # naming regions works on the wider rows too
     assert res.regions and res.regions[0].target.affordance
     assert set(QueryEngine.from_cache(store, both).cache.heads) == {"visual", "affordance"}

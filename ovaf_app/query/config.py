@@ -26,7 +26,8 @@ class QueryConfig:
     """Segment prior: f' = normalise(alpha f_segment + (1 - alpha) f) over each point's geometric segment,
     in 0..1 (0 disables it)."""
     observed_weight: float = 0.5
-    """Share of the labels' own per-point embeddings in each head's score, in 0..1 (0 = the field alone)."""
+    """Share of the labels' own per-point embeddings in each head's score, in 0..1 (0 = the field alone); a point
+    no label reached (for the visual head: none inside a detection) scores the field alone below 1."""
     max_regions: int = 10
     """Regions (each with a grasp target) kept per query, best first."""
     region_cell_voxels: float = 3.0

@@ -10,7 +10,8 @@ feature matrix).
 
 Observations (load time, once): a cache written by training also holds the labels' own per-point mean
 embeddings (field/observed.py, the training-free fusion). Each head's score is then (1 - w) * the field's
-cosine + w * the observations' cosine, w = QueryConfig.observed_weight (0 = the field alone). At load the two
+cosine + w * the observations' cosine, w = QueryConfig.observed_weight (0 = the field alone); a point that no
+label observed (a zero row) scores the field's cosine alone. At load the two
 coefficient blocks of a head are concatenated, with the weights folded into the query vector, so a query is
 still one mat-vec per head (of twice the width).
 
@@ -247,13 +248,13 @@ class QueryEngine:
         """(mapped prepared cache, column weights), built first when missing or stale; None when the folder
         cannot hold it (the blending then happens in memory)."""
         path = prepared.prepared_path_for(fpath)
-        key = prepared.prepared_key(fpath, self.smoothing, self.observed > 0)
+        key = prepared.prepared_key(fpath, self.smoothing, self.observed)
         got = prepared.open_prepared(path, key)
         if got is None:
             check_finite(fpath, cache)
             try:
                 seg = self._segments = ensure_segments(store) if self.smoothing > 0 else None
-                prepared.build_prepared(cache, seg, self.smoothing, self.observed > 0, path, key,
+                prepared.build_prepared(cache, seg, self.smoothing, self.observed, path, key,
                                         quantise=prepared.quantised(fpath))
             except OSError:
                 return None
@@ -944,7 +945,9 @@ def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache
     (1 - weight for the field's, weight for the observations'); observation heads never stay heads of their own.
     (For the field alone, weight 0, `_init` drops the observation heads before smoothing, so none reach here.)
 
-    With unit rows in both blocks, [(1 - w) B_f^T q, w B_o^T q] . [c_f, c_o] = (1 - w) cos_f + w cos_o."""
+    With unit rows in both blocks, [(1 - w) B_f^T q, w B_o^T q] . [c_f, c_o] = (1 - w) cos_f + w cos_o; a point
+    without an observation (c_o = 0) has its field block divided by (1 - w), so it scores cos_f
+    (prepared.unobserved_filled)."""
     heads: dict[str, HeadFeatures] = {}
     col_w: dict[str, torch.Tensor] = {}
     for h, hf in cache.heads.items():
@@ -955,7 +958,8 @@ def _with_observations(cache: FeatureCache, weight: float) -> tuple[FeatureCache
         if not usable:
             heads[h] = hf
             continue
+        oc = ob.coef.to(hf.coef.dtype)
         heads[h] = HeadFeatures(torch.cat([hf.basis, ob.basis], 1).contiguous(),
-                                torch.cat([hf.coef, ob.coef.to(hf.coef.dtype)], 1).contiguous())
+                                torch.cat([prepared.unobserved_filled(hf.coef, oc, weight), oc], 1).contiguous())
         col_w[h] = torch.cat([torch.full((hf.basis.shape[1],), 1.0 - weight), torch.full((ob.basis.shape[1],), weight)])
     return FeatureCache(heads, dict(cache.meta)), col_w

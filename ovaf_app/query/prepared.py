@@ -4,7 +4,7 @@
 (engine.py). For a large scene that is a second copy of the whole cache in memory; instead, the blended
 and concatenated heads are streamed, block by block, into `<field>.prepared.safetensors` beside the feature
 cache, which later opens map without reading (`FeatureCache.load(mmap=True)`). The file records the key it
-was made for (feature file size and time, segment config, smoothing, whether observations are included,
+was made for (feature file size and time, segment config, smoothing, the observations' weight,
 `PREPARED_VERSION`) and is rebuilt when the key changes. The arithmetic per element is that of
 `segments.smooth_coefficients` + `engine._with_observations`, in the cache's float16 (the tests compare them bit
 for bit). A feature cache of at least QUANTISE_MIN_BYTES is prepared as int8 rows with a scale each
@@ -26,7 +26,7 @@ from ..field.features import FeatureCache, HeadFeatures, map_safetensors, quanti
 from ..field.observed import OBSERVED_PREFIX, observed_name
 from ..scene.segments import SMOOTH_BLOCK, SegmentConfig
 
-PREPARED_VERSION = 2  # 2: int8 rows with scales for caches of QUANTISE_MIN_BYTES (1: float16 always)
+PREPARED_VERSION = 3  # 3: unobserved points' field block filled; 2: int8 rows for large caches; 1: float16
 PREPARED_SUFFIX = ".prepared.safetensors"
 MMAP_MIN_BYTES = 128 << 20  # caches at least this large are mapped (and prepared on disk) by default
 QUANTISE_MIN_BYTES = 512 << 20  # feature caches at least this large (~2 M points) are prepared as int8 rows
@@ -43,10 +43,11 @@ def prepared_path_for(features_path: Path) -> Path:
     return features_path.with_name(stem + PREPARED_SUFFIX)
 
 
-def prepared_key(features_path: Path, smoothing: float, with_observed: bool) -> str:
+def prepared_key(features_path: Path, smoothing: float, observed_weight: float) -> str:
     st = features_path.stat()
     return json.dumps({"version": PREPARED_VERSION, "features": [st.st_size, st.st_mtime_ns], "smoothing": smoothing,
-                       "observed": bool(with_observed), "segments": SegmentConfig().digest() if smoothing > 0 else None,
+                       "observed": float(observed_weight),
+                       "segments": SegmentConfig().digest() if smoothing > 0 else None,
                        "int8": quantised(features_path)}, sort_keys=True)
 
 
@@ -70,6 +71,24 @@ def _blend(coef: torch.Tensor, lab: torch.Tensor, mean: torch.Tensor | None, alp
     return o.div_(o.norm(dim=1, keepdim=True).clamp_min_(1e-12)).to(coef.dtype)
 
 
+def unobserved_filled(field: torch.Tensor, observed: torch.Tensor, weight: float) -> torch.Tensor:
+    """(n, kf) field coefficient rows, those of points without an observation divided by (1 - weight).
+
+    `observed`: the (n, ko) observation rows beside them, unit or zero (zero: no label sample reached the
+    point, or, for the visual head, none inside a detection). Under the query's column weights such a point
+    then scores the field's cosine, (1 - w) cos_f / (1 - w), not (1 - w) cos_f + w * 0: a missing
+    observation is not a dissimilar one. Unchanged (the same tensor) for a weight outside (0, 1) or when every
+    point is observed."""
+    if not 0.0 < weight < 1.0:
+        return field
+    empty = observed.float().norm(dim=1) < 0.5
+    if not bool(empty.any()):
+        return field
+    out = field.clone()
+    out[empty] = (field[empty].float() / (1.0 - weight)).to(field.dtype)
+    return out
+
+
 def _plan(cache: FeatureCache, with_observed: bool) -> dict[str, tuple[HeadFeatures, HeadFeatures | None]]:
     plan = {}
     for h, hf in cache.heads.items():
@@ -81,12 +100,14 @@ def _plan(cache: FeatureCache, with_observed: bool) -> dict[str, tuple[HeadFeatu
     return plan
 
 
-def build_prepared(cache: FeatureCache, segments: np.ndarray | None, smoothing: float, with_observed: bool,
+def build_prepared(cache: FeatureCache, segments: np.ndarray | None, smoothing: float, observed_weight: float,
                    out: Path, key: str, quantise: bool = False) -> None:
     """Stream the blended, concatenated heads of `cache` into `out`, as int8 rows with scales if `quantise`
-    (memory: the segment tables, one block, and the rows' scales until they are written after the rows)."""
+    (memory: the segment tables, one block, and the rows' scales until they are written after the rows);
+    observations are included for a weight above 0, and unobserved points' field rows filled for it
+    (unobserved_filled)."""
     lab = torch.as_tensor(np.asarray(segments, np.int64)) if smoothing > 0 else None
-    plan = _plan(cache, with_observed)
+    plan = _plan(cache, observed_weight > 0)
     specs, blocks_meta, scales = {}, {}, {}
     for h, (hf, ob) in plan.items():
         k = hf.basis.shape[1] + (ob.basis.shape[1] if ob is not None else 0)
@@ -112,6 +133,8 @@ def build_prepared(cache: FeatureCache, segments: np.ndarray | None, smoothing: 
         means = [_segment_means(p.coef, lab, smoothing) if lab is not None else None for p in parts]
         for a in range(0, hf.coef.shape[0], SMOOTH_BLOCK):
             bl = [_blend(p.coef, lab, m, smoothing, a).to(hf.coef.dtype) for p, m in zip(parts, means)]
+            if len(bl) > 1:
+                bl[0] = unobserved_filled(bl[0], bl[1], observed_weight)
             rows = torch.cat(bl, 1) if len(bl) > 1 else bl[0]
             if not quantise:
                 yield rows.numpy()
