@@ -191,14 +191,16 @@ def test_gui_draws_a_big_cloud_at_a_level_of_detail_and_its_highlight_whole(orac
     n = len(oracle_scene.cloud())
     # The overlay adds every selected point the subset lacks, up to the limit: a limit of at least the selection
     # thins none of them.
-    limit = max(1000, n // 5, len(QueryEngine(oracle_scene, trained_field).run([FRIDGE])[0].selected))
+    selected = np.asarray(QueryEngine(oracle_scene, trained_field).run([FRIDGE])[0].selected)
+    limit = max(1000, n // 5, len(selected))
     assert limit < n // 2
     rep, img = _run_gui(tmp_path, oracle_scene.path, "--field", str(trained_field), "--query", FRIDGE,
                         "--targets", "none", "--no-inset", "--display-points", str(limit))
     assert rep["points"] == n and 0.9 * limit <= rep["displayed_points"] <= limit < n
     assert rep["first_frame_s"] is not None, rep["first_frame_check"]  # the drawn subset is seen on screen
     assert rep["highlighted"] == rep["selected"] > 0  # the subset's share of the selection and the overlay's
-    sel = oracle_scene.cloud().xyz[_selected(trained_field, oracle_scene, rep)]
+    assert len(selected) == rep["selected"]  # the GUI's answer is the headless one, computed above
+    sel = oracle_scene.cloud().xyz[selected]
     px, (x0, y0, w, h) = _project(rep["screenshot_camera"], sel)
     want = np.zeros(img.shape[:2], np.uint8)
     want[px[:, 1], px[:, 0]] = 1
@@ -211,15 +213,6 @@ def test_gui_draws_a_big_cloud_at_a_level_of_detail_and_its_highlight_whole(orac
     assert pick["hit"] and 0 <= pick["index"] < n
     (picked,), (x0, y0, _, _) = _project(rep["screenshot_camera"], oracle_scene.cloud().xyz[pick["index"]][None])
     assert np.abs(picked - np.add(pick["hit_pixel"], (x0, y0))).max() <= 2, (picked, pick)
-
-
-def _selected(field: Path, store: SceneStore, rep: dict) -> np.ndarray:
-    """The points the headless query selects for the report's instruction (the GUI's answer, recomputed)."""
-    from ovaf_app.query.engine import QueryEngine
-
-    res = QueryEngine(store, field).run([rep["query"]])[0]
-    assert len(res.selected) == rep["selected"]
-    return np.asarray(res.selected)
 
 
 def test_gui_display_points_below_the_minimum_is_one_line_exit_2(oracle_scene):
