@@ -356,6 +356,11 @@ def test_labelset_build_round_trip_and_cache(gt_scene, text, tmp_path, monkeypat
     np.testing.assert_array_equal(back.xyz, ls.xyz)
     np.testing.assert_array_equal(back.det_aff_emb, ls.det_aff_emb)
     assert back.aff_texts == ls.aff_texts and back.meta == ls.meta
+    # Each sample's frame: a labelled frame, the one its detection came from, and saved with the rest.
+    np.testing.assert_array_equal(back.frame, ls.frame)
+    assert set(np.unique(ls.frame)) <= {int(r["id"]) for r in store.frame_records} and len(np.unique(ls.frame)) > 1
+    inside = ls.det_id >= 0
+    np.testing.assert_array_equal(ls.frame[inside], [ls.detections[d]["frame"] for d in ls.det_id[inside]])
     # Cached under its key: a second call loads it without labelling again; a config change gives a new hash.
     mine = cache_path(store, ls.meta["config_hash"])
     assert mine.is_file() and set((gt_scene / "cache").glob("labels-*.npz")) <= before | {mine}
@@ -463,6 +468,68 @@ def test_halo_is_only_near_the_part_another_instance_stays():
         BuildConfig.from_dict({"halo_link_voxels": -1.0})
 
 
+def _confirm_set(xyz, det_id, aff_id, dets, frame):
+    n = len(xyz)
+    return LabelSet(np.asarray(xyz, np.float32), np.zeros((n, 3), np.uint8), np.asarray(aff_id, np.int32),
+                    np.ones(n, np.float32), np.ones(n, np.float32), np.asarray(det_id, np.int32),
+                    [BACKGROUND_TEXT, "part"], np.eye(2, 384, dtype=np.float32),
+                    np.zeros((len(dets), 8), np.float32), [{"frame": f, "object": o} for f, o in dets],
+                    frame=np.asarray(frame, np.int32))
+
+
+def test_region_samples_no_other_view_confirms_are_dropped():
+    """A fridge patch two views (frames 0 and 1) agree on, with a spurious "oven" box of frame 2 over it; a
+    "lamp" box of frame 3 on a wall that frame 5 saw outside every box; a "mug" seen by one view only, nothing
+    else near it; a "cup" of frame 6 beside that frame's "table": a view is no evidence against itself."""
+    from ovaf_app.perception.refine import unconfirmed_samples
+
+    rng = np.random.default_rng(0)
+    patch = lambda x, k: np.c_[x + rng.uniform(0, 0.03, k), rng.uniform(0, 0.03, (k, 2))]
+    xyz = np.r_[patch(0.0, 20), patch(0.0, 20), patch(0.0, 10), patch(1.0, 10), patch(1.0, 10), patch(2.0, 10),
+                patch(0.0, 5), patch(3.0, 10), patch(3.0, 10)]
+    det = np.r_[np.full(20, 0), np.full(20, 1), np.full(10, 2), np.full(10, 3), np.full(10, -1), np.full(10, 4),
+                np.full(5, 2), np.full(10, 5), np.full(10, 6)]
+    aff = np.r_[np.ones(60), np.zeros(10), np.ones(10), np.zeros(5), np.ones(20)]  # the oven's 5: its background
+    frame = np.r_[np.full(20, 0), np.full(20, 1), np.full(10, 2), np.full(10, 3), np.full(10, 5), np.full(10, 4),
+                  np.full(5, 2), np.full(20, 6)]
+    dets = [(0, "fridge"), (1, "fridge"), (2, "oven"), (3, "lamp"), (4, "mug"), (6, "cup"), (6, "table")]
+    ls = _confirm_set(xyz, det, aff, dets, frame)
+    gone = unconfirmed_samples(ls, 0.02, min_others=3)
+    np.testing.assert_array_equal(np.flatnonzero(gone), np.r_[40:60])  # the oven's and the lamp's region samples
+    assert not unconfirmed_samples(ls, 0.02, min_others=11)[50:60].any()  # 10 others cannot outvote the lamp
+    assert not unconfirmed_samples(ls, 0.0, min_others=1).any()           # off
+    from dataclasses import replace
+    assert not unconfirmed_samples(replace(ls, frame=None), 0.02, min_others=3).any()  # no frames: no views
+
+
+def test_unconfirmed_samples_match_a_plain_reference():
+    """The cell tables against a loop over every pair of samples (27 cells about each, other frames)."""
+    from ovaf_app.perception.refine import unconfirmed_samples
+
+    rng = np.random.default_rng(3)
+    n, cell = 1500, 0.02
+    dets = [(int(rng.integers(0, 8)), f"object{rng.integers(0, 12)}") for _ in range(60)]
+    xyz = rng.uniform(-0.15, 0.15, (n, 3))
+    det = rng.integers(-1, len(dets), n)
+    aff = np.where(det >= 0, rng.integers(0, 2, n), 0)
+    frame = np.array([dets[d][0] if d >= 0 else rng.integers(0, 8) for d in det]) * 7 + 3  # any frame ids
+    ls = _confirm_set(xyz, det, aff, dets, frame)
+    c = np.floor(ls.xyz.astype(np.float64) / cell).astype(np.int64)
+    obj = np.array([dets[d][1] if d >= 0 else None for d in det], object)
+    want = np.zeros(n, bool)
+    for i in np.flatnonzero((aff > 0) & (det >= 0)):
+        near = (np.abs(c - c[i]).max(1) <= 1) & (frame != frame[i])
+        want[i] = near.sum() >= 4 and not (obj[near] == obj[i]).any()
+    got = unconfirmed_samples(ls, cell, min_others=4)
+    assert 20 < want.sum() < ((aff > 0) & (det >= 0)).sum() - 20, want.sum()
+    np.testing.assert_array_equal(got, want)
+    from ovaf_app.perception.build import BuildConfig
+    with pytest.raises(OvafError, match="confirm_voxels"):
+        BuildConfig.from_dict({"confirm_voxels": float("inf")})
+    with pytest.raises(OvafError, match="confirm_min_others"):
+        BuildConfig.from_dict({"confirm_min_others": 0})
+
+
 def test_labels_are_refined_against_the_scene_segments(gt_scene, text):
     """The refined labels are the unrefined ones minus the dropped halo samples (same sampling)."""
     from ovaf_app.perception.pipeline import ensure_labels
@@ -476,6 +543,11 @@ def test_labels_are_refined_against_the_scene_segments(gt_scene, text):
     rows = {r.tobytes() for r in np.c_[raw.xyz, raw.aff_id[:, None].astype(np.float32)]}
     assert all(r.tobytes() in rows for r in np.c_[ls.xyz, ls.aff_id[:, None].astype(np.float32)])
     assert (ls.aff_id == 0).sum() == (raw.aff_id == 0).sum()
+    # Unconfirmed samples leave before the halo rule; confirm_voxels 0 keeps them (and drops no background).
+    kept = ensure_labels(store, "auto", config={"build": {"target_points": 20_000, "halo_share": 0.0,
+                                                          "confirm_voxels": 0.0}}, progress=False)
+    assert "unconfirmed" not in kept.meta and len(kept) - len(raw) == raw.meta["unconfirmed"] > 0
+    assert (kept.aff_id == 0).sum() == (raw.aff_id == 0).sum()
     with pytest.raises(OvafError, match="halo_share"):
         ensure_labels(store, "auto", config={"build": {"halo_share": float("nan")}}, progress=False)
 

@@ -52,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     kf = ls.meta.get("keyframes") or {}
     if kf.get("mode") == "auto":
         print(f"  keyframes: {len(kf.get('frames', []))} of {kf.get('candidates')} frames labelled")
+    if "unconfirmed" in ls.meta:
+        print(f"  unconfirmed: {ls.meta['unconfirmed']:,} region samples dropped (no other view near them "
+              f"names their object)")
     halo = ls.meta.get("halo")
     if halo:
         print(f"  halo: {halo['dropped']:,} of {halo['region_samples']:,} region samples dropped (on segments their "

@@ -58,6 +58,9 @@ class BuildConfig:
     halo_min_owned: int = 20         # samples on owned segments that make a label's other samples halo
     halo_link_voxels: float = 3.0    # halo = samples chained to the label's owned ones at most this many voxels
     #                                  apart (another instance lies apart and stays); 0: all off-segment samples
+    confirm_voxels: float = 3.0      # perception/refine.py: region samples no other frame's sample in the 27 cells
+    #                                  of this many voxels around names the same object leave; 0 = off
+    confirm_min_others: int = 5      # ... when at least this many samples of other frames are there
 
     def for_cloud(self, n_cloud: int) -> "BuildConfig":
         """These settings for a scene cloud of `n_cloud` points: target_points scaled by n_cloud /
@@ -84,6 +87,9 @@ class BuildConfig:
         if not (math.isfinite(cfg.halo_link_voxels) and cfg.halo_link_voxels >= 0):
             raise OvafError(f"build config: halo_link_voxels must be a finite number >= 0, got "
                             f"{cfg.halo_link_voxels}")
+        if not (math.isfinite(cfg.confirm_voxels) and cfg.confirm_voxels >= 0) or cfg.confirm_min_others < 1:
+            raise OvafError(f"build config: confirm_voxels must be a finite number >= 0 and confirm_min_others "
+                            f">= 1, got {cfg.confirm_voxels}, {cfg.confirm_min_others}")
         return cfg
 
 
@@ -107,7 +113,8 @@ class _Builder:
         self.per_frame = max(1, int(math.ceil(cfg.target_points / max(1, num_frames))))
         self.texts: dict[str, int] = {BACKGROUND_TEXT: BACKGROUND_ID}
         self.text_info: list[dict[str, Any]] = [{"object": None, "part": None, "affordance": None}]
-        self.cols: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "rgb", "aff_id", "heat", "weight", "det_id")}
+        self.cols: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "rgb", "aff_id", "heat", "weight", "det_id",
+                                                                  "frame")}
         self.detections: list[dict[str, Any]] = []
         self.det_emb: list[np.ndarray | None] = []
         self.det_maps: list[list[tuple[int, float]]] = []  # per detection: (aff id, mean region weight)
@@ -221,6 +228,7 @@ class _Builder:
         self.cols["heat"].append(h.astype(np.float32))
         self.cols["weight"].append(w.astype(np.float32))
         self.cols["det_id"].append(det[pick].astype(np.int32))
+        self.cols["frame"].append(np.full(len(pick), frame_index, np.int32))
         return int(len(pick))
 
     def finish(self, text: TextEncoder, visual_dim: int, meta: dict[str, Any]) -> LabelSet:
@@ -238,11 +246,11 @@ class _Builder:
         cat = {k: (np.concatenate(v) if v else None) for k, v in self.cols.items()}
         empty = {"xyz": np.zeros((0, 3), np.float32), "rgb": np.zeros((0, 3), np.uint8),
                  "aff_id": np.zeros(0, np.int32), "heat": np.zeros(0, np.float32),
-                 "weight": np.zeros(0, np.float32), "det_id": np.zeros(0, np.int32)}
+                 "weight": np.zeros(0, np.float32), "det_id": np.zeros(0, np.int32), "frame": np.zeros(0, np.int32)}
         cat = {k: (v if v is not None else empty[k]) for k, v in cat.items()}
         meta = {**meta, "aff_info": self.text_info, "build": asdict(self.cfg)}
         ls = LabelSet(cat["xyz"], cat["rgb"], cat["aff_id"], cat["heat"], cat["weight"], cat["det_id"],
-                      aff_texts, aff_emb, det_emb, self.detections, meta, comp)
+                      aff_texts, aff_emb, det_emb, self.detections, meta, comp, cat["frame"])
         ls.validate()
         return ls
 

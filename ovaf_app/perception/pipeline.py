@@ -33,7 +33,8 @@ from .refine import refine_labels
 from .knowledge import Knowledge
 from .text import TextEncoder, resolve_identity
 
-FORMAT_VERSION = 4  # bump when the labelling code changes its output (3: texts embedded one at a time; 4: halo)
+FORMAT_VERSION = 5  # bump when the labelling code changes its output (3: texts embedded one at a time; 4: halo;
+#                    5: each sample's frame, unconfirmed samples dropped)
 UNHASHED = ("device", "batch_sizes", "stride", "max_frames", "build", "noise", "keyframes")  # hashed elsewhere, or output-neutral
 
 
@@ -216,7 +217,8 @@ def ensure_labels(store: SceneStore, labeler: str = "auto", config: dict | None 
     try:
         ls = build_labelset((store.load_frame(i) for i in positions), lab, text, n,
                             build_cfg.for_cloud(len(store.cloud())), meta, on_frame)
-        ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned, build_cfg.halo_link_voxels)
+        ls = refine_labels(store, ls, build_cfg.halo_share, build_cfg.halo_min_owned, build_cfg.halo_link_voxels,
+                           build_cfg.confirm_voxels, build_cfg.confirm_min_others)
         ls.meta["seconds"] = round(time.perf_counter() - t0, 3)
         if rec is not None:
             rec.log_labels(ls)

@@ -12,9 +12,16 @@ a hob whose segment the stove top shares) and stay where the label is their poin
 are strays (a wrong name, a drifted frame) and go. A label that owns no segment (a part smaller than its
 segment: the light switch inside the wall's segment) keeps every sample. Background samples are never
 dropped.
+
+Before that, region samples no other view confirms are dropped (`unconfirmed_samples`): a spurious box or a
+detection named after a confusable object labels a patch in one frame, while every other view of that patch
+names something else or nothing. A region sample leaves when none of the samples around it (the 27 cells of
+`cell` metres about its own) that came from another frame names its detection's object, though at least
+`min_others` of them are there to say so. A part seen by one view only keeps its samples.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -81,6 +88,55 @@ def wins_point(point: np.ndarray, label: np.ndarray,
     return (point >= 0) & (vote[np.maximum(point, 0)] == label)
 
 
+def unconfirmed_samples(labels: LabelSet, cell: float, min_others: int) -> np.ndarray:
+    """(n,) bool: region samples whose detection's object no sample of another frame in the 3x3x3 cells of
+    `cell` metres around names, though at least `min_others` samples of other frames (inside a box or not) are
+    in those cells. A set without its samples' frames (`labels.frame` None) has nothing to confirm: all False."""
+    from itertools import product
+
+    n = len(labels)
+    region = (labels.aff_id != BACKGROUND_ID) & (labels.det_id >= 0)
+    if not region.any() or cell <= 0 or labels.frame is None:
+        return np.zeros(n, bool)
+    names: dict[str, int] = {}
+    det_obj = np.array([names.setdefault(str(d.get("object")), len(names)) for d in labels.detections], np.int64)
+    det = labels.det_id.astype(np.int64)
+    obj = np.where(det >= 0, det_obj[np.maximum(det, 0)], -1) + 1  # 0: outside every box
+    frame = np.unique(labels.frame, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    obj_frame = np.unique(obj * (int(frame.max()) + 1) + frame, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    c = np.floor(labels.xyz.astype(np.float64) / cell).astype(np.int64)
+    c -= c.min(0) - 1  # a margin of one cell: every neighbour of a sample's cell indexes inside dims
+    dims = tuple(int(v) for v in c.max(0) + 2)
+    cells, cid = np.unique(np.ravel_multi_index(c.T, dims), return_inverse=True)
+    cid = cid.reshape(-1).astype(np.int64)
+    n_obj, n_frame, n_of = int(obj.max()) + 1, int(frame.max()) + 1, int(obj_frame.max()) + 1
+
+    def table(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.unique(key, return_counts=True)
+
+    def count(tab: tuple[np.ndarray, np.ndarray], key: np.ndarray) -> np.ndarray:
+        u, k = tab
+        j = np.minimum(np.searchsorted(u, key), len(u) - 1)
+        return np.where(u[j] == key, k[j], 0)
+
+    tabs = (table(cid), table(cid * n_frame + frame), table(cid * n_obj + obj), table(cid * n_of + obj_frame))
+    q = np.flatnonzero(region)
+    qc, qf, qo, qof = c[q], frame[q], obj[q], obj_frame[q]
+    others = np.zeros(len(q), np.int64)
+    agree = np.zeros(len(q), np.int64)
+    for off in product((-1, 0, 1), repeat=3):
+        key = np.ravel_multi_index((qc + np.asarray(off)).T, dims)
+        j = np.minimum(np.searchsorted(cells, key), len(cells) - 1)
+        there = cells[j] == key
+        nc = np.where(there, j, -1)  # an absent cell counts nothing (keys of cell -1 match no table row)
+        t_all, t_frame, t_obj, t_of = tabs
+        others += np.where(there, count(t_all, nc) - count(t_frame, nc * n_frame + qf), 0)
+        agree += np.where(there, count(t_obj, nc * n_obj + qo) - count(t_of, nc * n_of + qof), 0)
+    out = np.zeros(n, bool)
+    out[q] = (agree == 0) & (others >= int(min_others))
+    return out
+
+
 def drop_halo(labels: LabelSet, point: np.ndarray, segment: np.ndarray, share: float,
               min_owned: int, link: float = 0.0) -> tuple[LabelSet, dict[str, Any]]:
     """`labels` without the region samples of anchored labels on segments they do not own, and counts.
@@ -137,11 +193,17 @@ def _connected_to_owned(xyz: np.ndarray, label: np.ndarray, owned: np.ndarray, c
     return out
 
 
-def refine_labels(store, labels: LabelSet, share: float, min_owned: int, link_voxels: float = 0.0) -> LabelSet:
-    """drop_halo against `store`'s cloud and cached segments (halo chains `link_voxels` of its voxels); the
-    counts go into labels.meta["halo"]."""
+def refine_labels(store, labels: LabelSet, share: float, min_owned: int, link_voxels: float = 0.0,
+                  confirm_voxels: float = 0.0, confirm_min_others: int = 1) -> LabelSet:
+    """Unconfirmed samples dropped (cells of `confirm_voxels` of `store`'s voxels; 0: off; the count in
+    labels.meta["unconfirmed"]), then drop_halo against `store`'s cloud and cached segments (halo chains
+    `link_voxels` of its voxels; 0 share: off); the counts go into labels.meta["halo"]."""
     from ..scene.segments import ensure_segments
 
+    if len(labels) and confirm_voxels > 0:
+        gone = unconfirmed_samples(labels, confirm_voxels * store.voxel, confirm_min_others)
+        labels = replace(labels.rows(~gone) if gone.any() else labels,
+                         meta={**labels.meta, "unconfirmed": int(gone.sum())})
     if share <= 0 or len(labels) == 0:
         return labels
     cloud = store.cloud()
