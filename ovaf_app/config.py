@@ -59,14 +59,20 @@ class ProjectConfig:
         stage runs (whichever stage reads the file)."""
         from .errors import OvafError
         from .perception.annotations_config import AnnotationLabelerConfig
+        from .perception.build import BuildConfig
         from .perception.models_config import ModelLabelerConfig
 
         self.fusion(), self.reader(), self.field(), self.query()
         for name, kind in (("annotations", AnnotationLabelerConfig), ("models", ModelLabelerConfig)):
+            settings = self.labeler_settings(name)
             try:
-                kind.from_mapping(self.labeler_settings(name))
+                kind.from_mapping(settings)
             except OvafError as exc:
                 raise InputError(self.source, f"[label.{name}]: {exc}") from None
+            try:
+                BuildConfig.from_dict(settings.get("build"))
+            except (OvafError, TypeError) as exc:
+                raise InputError(self.source, f"[label.build]: {exc}") from None
 
     @staticmethod
     def from_mapping(data: Mapping[str, Any], source: str = "config") -> "ProjectConfig":

@@ -582,15 +582,18 @@ def test_label_cli(tmp_path, gt_scene, capsys, text):
     assert "Traceback" not in p.stderr
     bad = tmp_path / "bad.json"
     bad.write_text("{nope")
+    settings = tmp_path / "settings.json"
+    settings.write_text('{"build": {"confirm_min_others": 0}}')
     for argv, needle in ([str(tmp_path / "nope")], "scene.json"), ([str(gt_scene), "--config", str(bad)], "bad.json"), \
-            ([str(gt_scene), "--noise", "-1"], "--noise"):
+            ([str(gt_scene), "--noise", "-1"], "--noise"), \
+            ([str(gt_scene), "--config", str(settings)], "settings.json: build settings: build config: confirm_min_others"):
         assert main(["label", *argv, "--quiet"]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and needle in err, err
     assert main(["label", str(gt_scene), "--quiet", "--noise", "0.7"]) == 0
     out = capsys.readouterr().out
     assert "annotations" in out and "detections" in out and "points" in out and "labels-" in out
-    assert "region samples dropped" in out
+    assert "region samples dropped" in out and "unconfirmed:" in out
     rrd = tmp_path / "old.rrd"
     rrd.write_bytes(b"an earlier recording")
     assert main(["label", str(gt_scene), "--quiet", "--rerun", str(rrd)]) == 2   # refused before any labelling

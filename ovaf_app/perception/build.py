@@ -75,6 +75,11 @@ class BuildConfig:
         known = {f.name for f in fields(BuildConfig)}
         if set(d) - known:
             raise OvafError(f"build config: unknown keys {sorted(set(d) - known)} (known: {sorted(known)})")
+        for f in fields(BuildConfig):
+            v = d.get(f.name)
+            if f.name in d and isinstance(f.default, (int, float)) and (isinstance(v, bool) or
+                                                                          not isinstance(v, (int, float))):
+                raise OvafError(f"build config: {f.name} must be a number, got {v!r}")
         cfg = BuildConfig(**d)
         if cfg.tau_mode not in TAU_MODES:
             raise OvafError(f"build config: tau_mode must be one of {TAU_MODES}")
@@ -87,9 +92,10 @@ class BuildConfig:
         if not (math.isfinite(cfg.halo_link_voxels) and cfg.halo_link_voxels >= 0):
             raise OvafError(f"build config: halo_link_voxels must be a finite number >= 0, got "
                             f"{cfg.halo_link_voxels}")
-        if not (math.isfinite(cfg.confirm_voxels) and cfg.confirm_voxels >= 0) or cfg.confirm_min_others < 1:
-            raise OvafError(f"build config: confirm_voxels must be a finite number >= 0 and confirm_min_others "
-                            f">= 1, got {cfg.confirm_voxels}, {cfg.confirm_min_others}")
+        if not (math.isfinite(cfg.confirm_voxels) and cfg.confirm_voxels >= 0):
+            raise OvafError(f"build config: confirm_voxels must be a finite number >= 0, got {cfg.confirm_voxels}")
+        if cfg.confirm_min_others < 1:
+            raise OvafError(f"build config: confirm_min_others must be >= 1, got {cfg.confirm_min_others}")
         return cfg
 
 

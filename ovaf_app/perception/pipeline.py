@@ -58,11 +58,17 @@ def label_request(store: SceneStore, path: str | Path | None, labeler: str | Non
     data = read_config_file(path, "perception config") if path else {}
     if is_project(data):
         project = ProjectConfig.from_mapping(data, str(path))
+        project.validate()  # a mistake anywhere in the file: one line naming it, before any labelling
         req = project.label_request()
         name = resolve_labeler_name(store, labeler or req["labeler"] or "auto")
         return {"labeler": name, "config": project.labeler_settings(name),
                 "noise": noise if noise is not None else req["noise"], "keyframes": keyframes or req["keyframes"]}
     config = dict(data["perception"] if isinstance(data.get("perception"), dict) else data)
+    if path:
+        try:
+            BuildConfig.from_dict(config.get("build"))
+        except (OvafError, TypeError) as exc:
+            raise InputError(path, f"build settings: {exc}") from None
     return {"labeler": labeler or "auto", "config": config, "noise": noise, "keyframes": keyframes}
 
 
