@@ -107,7 +107,8 @@ def unconfirmed_samples(labels: LabelSet, cell: float, min_others: int) -> np.nd
     c = np.floor(labels.xyz.astype(np.float64) / cell).astype(np.int64)
     c -= c.min(0) - 1  # a margin of one cell: every neighbour of a sample's cell indexes inside dims
     dims = tuple(int(v) for v in c.max(0) + 2)
-    cells, cid = np.unique(np.ravel_multi_index(c.T, dims), return_inverse=True)
+    packed = np.ravel_multi_index(c.T, dims)
+    cells, cid = np.unique(packed, return_inverse=True)
     cid = cid.reshape(-1).astype(np.int64)
     n_obj, n_frame, n_of = int(obj.max()) + 1, int(frame.max()) + 1, int(obj_frame.max()) + 1
 
@@ -119,21 +120,27 @@ def unconfirmed_samples(labels: LabelSet, cell: float, min_others: int) -> np.nd
         j = np.minimum(np.searchsorted(u, key), len(u) - 1)
         return np.where(u[j] == key, k[j], 0)
 
-    tabs = (table(cid), table(cid * n_frame + frame), table(cid * n_obj + obj), table(cid * n_of + obj_frame))
+    per_cell = np.bincount(cid, minlength=len(cells))
+    t_frame, t_obj, t_of = table(cid * n_frame + frame), table(cid * n_obj + obj), table(cid * n_of + obj_frame)
+    # Region samples alike in cell, object and frame get one answer; their groups come sorted by cell, so the
+    # neighbour keys below are sorted too and the lookups stay in cache.
     q = np.flatnonzero(region)
-    qc, qf, qo, qof = c[q], frame[q], obj[q], obj_frame[q]
-    others = np.zeros(len(q), np.int64)
-    agree = np.zeros(len(q), np.int64)
+    _, first, group = np.unique(cid[q] * n_of + obj_frame[q], return_index=True, return_inverse=True)
+    g = q[first]
+    gp, gf, go, gof = packed[g], frame[g], obj[g], obj_frame[g]
+    others = np.zeros(len(g), np.int64)
+    agree = np.zeros(len(g), np.int64)
+    strides = np.array([dims[1] * dims[2], dims[2], 1], np.int64)  # of the packed (row-major) cell index
     for off in product((-1, 0, 1), repeat=3):
-        key = np.ravel_multi_index((qc + np.asarray(off)).T, dims)
+        key = gp + int(np.dot(off, strides))
         j = np.minimum(np.searchsorted(cells, key), len(cells) - 1)
         there = cells[j] == key
         nc = np.where(there, j, -1)  # an absent cell counts nothing (keys of cell -1 match no table row)
-        t_all, t_frame, t_obj, t_of = tabs
-        others += np.where(there, count(t_all, nc) - count(t_frame, nc * n_frame + qf), 0)
-        agree += np.where(there, count(t_obj, nc * n_obj + qo) - count(t_of, nc * n_of + qof), 0)
+        others += np.where(there, per_cell[j] - count(t_frame, nc * n_frame + gf), 0)
+        agree += np.where(there, count(t_obj, nc * n_obj + go) - count(t_of, nc * n_of + gof), 0)
+    gone = (agree == 0) & (others >= int(min_others))
     out = np.zeros(n, bool)
-    out[q] = (agree == 0) & (others >= int(min_others))
+    out[q] = gone[group.reshape(-1)]
     return out
 
 
