@@ -71,7 +71,7 @@ class ProjectConfig:
                 raise InputError(self.source, f"[label.{name}]: {exc}") from None
             try:
                 BuildConfig.from_dict(settings.get("build"))
-            except (OvafError, TypeError) as exc:
+            except OvafError as exc:
                 raise InputError(self.source, f"[label.build]: {exc}") from None
 
     @staticmethod

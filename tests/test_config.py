@@ -127,6 +127,7 @@ def test_ingest_reads_fusion_and_ingest_tables_and_flags_win(tmp_path):
     ("[label.build]\nconfirm_voxels = -1.0\n", "[label.build]: build config: confirm_voxels must be a finite"),
     ("[label.build]\nconfirm_voxels = \"x\"\n", "confirm_voxels must be a number, got 'x'"),
     ("[label.build]\nhalo_sare = 0.5\n", "unknown keys ['halo_sare']"),
+    ("[label]\nbuild = 3\n", "[label.build]: build config must be a table of settings, got 3"),
     ("query = 3\n", "not an ovaf project file"),
 ])
 def test_bad_project_files_are_one_line_errors_naming_the_file(tmp_path, capsys, text, needle):

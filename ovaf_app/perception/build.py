@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -70,7 +70,9 @@ class BuildConfig:
         return replace(self, target_points=math.ceil(self.target_points * n_cloud / self.reference_cloud))
 
     @staticmethod
-    def from_dict(d: dict[str, Any] | None) -> "BuildConfig":
+    def from_dict(d: Mapping[str, Any] | None) -> "BuildConfig":
+        if d is not None and not isinstance(d, Mapping):
+            raise OvafError(f"build config must be a table of settings, got {d!r}")
         d = dict(d or {})
         known = {f.name for f in fields(BuildConfig)}
         if set(d) - known:

@@ -67,7 +67,7 @@ def label_request(store: SceneStore, path: str | Path | None, labeler: str | Non
     if path:
         try:
             BuildConfig.from_dict(config.get("build"))
-        except (OvafError, TypeError) as exc:
+        except OvafError as exc:
             raise InputError(path, f"build settings: {exc}") from None
     return {"labeler": labeler or "auto", "config": config, "noise": noise, "keyframes": keyframes}
 
